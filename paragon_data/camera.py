@@ -1,0 +1,146 @@
+"""The camera of a scene: look-at pose, pinhole intrinsics, and pixel <-> table conversion.
+
+The camera is stored with every scene (``scenes.camera`` JSON), so any consumer can turn a
+pixel into table metres and back without PyBullet. Conventions: pixel ``u`` grows to the right,
+``v`` downwards, origin at the top-left corner of the image; OpenGL matrices are column-major
+16-lists as PyBullet takes them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+TABLE_TOP_Z = 0.626  # height of pybullet_data's table/table.urdf top, metres
+
+NOMINAL_EYE = (0.0, -0.62, 1.22)
+NOMINAL_TARGET = (0.0, 0.03, TABLE_TOP_Z)
+NOMINAL_FOV_DEG = 45.0  # vertical field of view
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera looking from ``eye`` at ``target``."""
+
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    up: tuple[float, float, float]
+    fov_deg: float
+    width: int
+    height: int
+    near: float = 0.05
+    far: float = 5.0
+
+    @property
+    def fx(self) -> float:
+        """Focal length in pixels (square pixels, so also fy)."""
+        return (self.height / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """The 3x3 matrix K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]."""
+        return np.array([[self.fx, 0.0, self.width / 2.0], [0.0, self.fx, self.height / 2.0], [0.0, 0.0, 1.0]])
+
+    def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unit vectors (right, down, forward) of the camera in world coordinates."""
+        forward = _unit(np.subtract(self.target, self.eye))
+        right = _unit(np.cross(forward, self.up))
+        down = np.cross(forward, right)
+        return right, down, forward
+
+    def view_matrix(self) -> list[float]:
+        """OpenGL view matrix (column-major), equal to ``pybullet.computeViewMatrix``."""
+        right, down, forward = self.axes()
+        up = -down
+        rot = np.stack([right, up, -forward])  # (3, 3) rows: camera x, y, z in world
+        m = np.eye(4)
+        m[:3, :3] = rot
+        m[:3, 3] = -rot @ np.asarray(self.eye, float)
+        return m.T.reshape(-1).tolist()
+
+    def projection_matrix(self) -> list[float]:
+        """OpenGL projection matrix (column-major), equal to ``pybullet.computeProjectionMatrixFOV``."""
+        f = 1.0 / math.tan(math.radians(self.fov_deg) / 2.0)
+        aspect = self.width / self.height
+        n, fa = self.near, self.far
+        m = np.zeros((4, 4))
+        m[0, 0] = f / aspect
+        m[1, 1] = f
+        m[2, 2] = (fa + n) / (n - fa)
+        m[2, 3] = 2 * fa * n / (n - fa)
+        m[3, 2] = -1.0
+        return m.T.reshape(-1).tolist()
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """World points ``(N, 3)`` to pixels ``(N, 2)`` as (u, v)."""
+        points = np.atleast_2d(np.asarray(points, float))
+        right, down, forward = self.axes()
+        rel = points - np.asarray(self.eye, float)  # (N, 3)
+        depth = rel @ forward  # (N,)
+        if np.any(depth <= 0):
+            raise ValueError("a point lies behind the camera")
+        u = self.width / 2.0 + self.fx * (rel @ right) / depth
+        v = self.height / 2.0 + self.fx * (rel @ down) / depth
+        return np.stack([u, v], axis=-1)
+
+    def pixel_to_table(self, pixels: np.ndarray, z: float = TABLE_TOP_Z) -> np.ndarray:
+        """Pixels ``(N, 2)`` to world points ``(N, 3)`` where their rays meet the plane at height ``z``."""
+        pixels = np.atleast_2d(np.asarray(pixels, float))
+        right, down, forward = self.axes()
+        x = (pixels[:, 0] - self.width / 2.0) / self.fx
+        y = (pixels[:, 1] - self.height / 2.0) / self.fx
+        rays = forward[None] + x[:, None] * right[None] + y[:, None] * down[None]  # (N, 3)
+        eye = np.asarray(self.eye, float)
+        if np.any(np.abs(rays[:, 2]) < 1e-9):
+            raise ValueError("a pixel's ray is parallel to the table")
+        t = (z - eye[2]) / rays[:, 2]
+        if np.any(t <= 0):
+            raise ValueError("a pixel's ray does not reach the table (it points above the horizon)")
+        return eye[None] + t[:, None] * rays
+
+    def to_json(self) -> str:
+        data = asdict(self)
+        data.update(
+            intrinsics=self.intrinsics.tolist(),
+            view_matrix=self.view_matrix(),
+            projection_matrix=self.projection_matrix(),
+        )
+        return json.dumps(data)
+
+    @classmethod
+    def from_json(cls, text: str) -> "Camera":
+        data = json.loads(text)
+        return cls(
+            eye=tuple(data["eye"]),
+            target=tuple(data["target"]),
+            up=tuple(data["up"]),
+            fov_deg=float(data["fov_deg"]),
+            width=int(data["width"]),
+            height=int(data["height"]),
+            near=float(data["near"]),
+            far=float(data["far"]),
+        )
+
+
+def sample_camera(rng: np.random.Generator, width: int, height: int, jitter_m: float, jitter_deg: float) -> Camera:
+    """The nominal front view with a small random shift of the eye and a small yaw about the table centre."""
+    yaw = math.radians(rng.uniform(-jitter_deg, jitter_deg))
+    ex, ey, ez = NOMINAL_EYE
+    eye = np.array([ex * math.cos(yaw) - ey * math.sin(yaw), ex * math.sin(yaw) + ey * math.cos(yaw), ez])
+    eye = eye + rng.uniform(-jitter_m, jitter_m, size=3)
+    target = np.asarray(NOMINAL_TARGET) + np.append(rng.uniform(-jitter_m / 2, jitter_m / 2, size=2), 0.0)
+    return Camera(
+        eye=tuple(float(c) for c in eye),
+        target=tuple(float(c) for c in target),
+        up=(0.0, 0.0, 1.0),
+        fov_deg=NOMINAL_FOV_DEG,
+        width=width,
+        height=height,
+    )
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return np.asarray(v, float) / float(np.linalg.norm(v))

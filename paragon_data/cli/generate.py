@@ -1,0 +1,47 @@
+"""``paragon-data generate``: scenes and placement tasks, rendered before and after."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from paragon_data.cli.common import WorkspaceOption, console, load_workspace, user_errors
+from paragon_data.config import with_overrides
+
+
+def generate(
+    workspace: WorkspaceOption = Path("."),
+    scenes: Annotated[int, typer.Option("--scenes", "-n", min=1, help="Scenes in the run (indices 0..n-1).")] = 50,
+    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Parallel simulator processes.")] = 1,
+    seed: Annotated[Optional[int], typer.Option(help="Run seed (default: [generate] seed).")] = None,
+    renderer: Annotated[Optional[str], typer.Option(help="auto, egl or tiny (default: [generate] renderer).")] = None,
+    width: Annotated[Optional[int], typer.Option(help="Image width in pixels.")] = None,
+    height: Annotated[Optional[int], typer.Option(help="Image height in pixels.")] = None,
+) -> None:
+    """Generate scenes with one placement task each. Re-running the same command resumes it."""
+    from paragon_data.generate import run_generation  # imports PyBullet, which prints on import
+
+    ws = load_workspace(workspace)
+    with user_errors():
+        config = with_overrides(ws.config.generate, seed=seed, renderer=renderer, image_width=width, image_height=height)
+    columns = (TextColumn("generating"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=False) as progress:
+        bar = progress.add_task("scenes", total=None)
+        summary = run_generation(
+            ws,
+            config,
+            scenes,
+            workers,
+            on_start=lambda todo: progress.update(bar, total=todo),
+            on_result=lambda _: progress.advance(bar),
+        )
+    console.print(
+        f"run {summary.run_id}: {summary.generated} new tasks, {summary.skipped} scenes skipped, "
+        f"{summary.already_done} already done; {summary.pairs_per_second:.1f} pairs/s; "
+        f"renderer {summary.renderer or '-'}"
+    )
+    for category, count in sorted(summary.categories.items()):
+        console.print(f"  {category}: {count}")

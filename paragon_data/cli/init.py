@@ -1,0 +1,18 @@
+"""``paragon-data init``: create a workspace."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from paragon_data.cli.common import console, user_errors
+from paragon_data.workspace import CONFIG_NAME, DB_NAME, init_workspace
+
+
+def init(directory: Annotated[Path, typer.Argument(help="Folder to create the workspace in.")] = Path(".")) -> None:
+    """Create a workspace: paragon.toml, the DuckDB database and its folders. Safe to re-run."""
+    with user_errors():
+        workspace = init_workspace(directory)
+    console.print(f"workspace ready at {workspace.root} ({CONFIG_NAME}, {DB_NAME})")

@@ -1,0 +1,157 @@
+"""Placement programs: which object moves and which relations its new place must satisfy.
+
+A program is a target object and one (single) or 2-3 (compositional) clauses, each a relation
+to reference objects. It is stored as JSON on the task row and evaluated with ``relations``: a
+placement succeeds when it obeys the placement rules and every clause holds. Success of a
+weighted set of particles is the total weight of the particles that succeed.
+
+Comp* tasks use a composition *signature* (the sorted multiset of relation types) from
+``COMP_STAR_SIGNATURES``: a fixed, documented list that the generator never puts in a training
+split, so a test on them measures generalisation to unseen compositions of seen relations.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from paragon_data.relations import Layout, arity, check_relation, placement_margin, relation_margin
+
+# Held out of every training split. Each relation type in them appears in training on its own
+# and in other compositions; only these combinations are new at test time.
+COMP_STAR_SIGNATURES: frozenset[str] = frozenset(
+    {
+        "behind+left",
+        "front-right+near",
+        "between+front",
+        "behind-left+right",
+        "behind+front-left+near",
+        "left+near+right",
+    }
+)
+
+
+def signature_of(relations: list[str] | tuple[str, ...]) -> str:
+    """The composition signature: relation types sorted and joined by '+'."""
+    return "+".join(sorted(relations))
+
+
+@dataclass(frozen=True)
+class Clause:
+    """One relation of a program.
+
+    Attributes:
+        relation: a name from ``relations.RELATIONS``.
+        refs: the reference objects the generator chose (two for "between"), by object index.
+        candidates: per reference slot, every object its expression matches (more than one when
+            the reference is ambiguous); each slot contains the chosen ref.
+    """
+
+    relation: str
+    refs: tuple[int, ...]
+    candidates: tuple[tuple[int, ...], ...]
+
+    def __post_init__(self) -> None:
+        check_relation(self.relation)
+        if len(self.refs) != arity(self.relation) or len(self.candidates) != len(self.refs):
+            raise ValueError(f"clause {self.relation!r} needs {arity(self.relation)} reference(s): {self}")
+        for ref, slot in zip(self.refs, self.candidates):
+            if ref not in slot:
+                raise ValueError(f"clause {self.relation!r}: reference {ref} missing from its candidates {slot}")
+
+    @property
+    def ambiguous(self) -> bool:
+        return any(len(slot) > 1 for slot in self.candidates)
+
+
+@dataclass(frozen=True)
+class Program:
+    """A target object and the clauses its placement must satisfy."""
+
+    target: int
+    clauses: tuple[Clause, ...]
+
+    def __post_init__(self) -> None:
+        if not 1 <= len(self.clauses) <= 3:
+            raise ValueError(f"a program has 1 to 3 clauses, got {len(self.clauses)}")
+        for clause in self.clauses:
+            if any(self.target in slot for slot in clause.candidates):
+                raise ValueError(f"the target {self.target} cannot be its own reference: {clause}")
+
+    @property
+    def relations(self) -> tuple[str, ...]:
+        return tuple(c.relation for c in self.clauses)
+
+    @property
+    def signature(self) -> str:
+        return signature_of(self.relations)
+
+    @property
+    def category(self) -> str:
+        """'single' for one relation, 'comp' for a composition of 2-3."""
+        return "single" if len(self.clauses) == 1 else "comp"
+
+    @property
+    def comp_star(self) -> bool:
+        return self.signature in COMP_STAR_SIGNATURES
+
+    @property
+    def ambiguous(self) -> bool:
+        return any(c.ambiguous for c in self.clauses)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "target": self.target,
+            "clauses": [
+                {"relation": c.relation, "refs": list(c.refs), "candidates": [list(s) for s in c.candidates]}
+                for c in self.clauses
+            ],
+        }
+
+    @classmethod
+    def from_json(cls, text: str) -> "Program":
+        data = json.loads(text)
+        return cls(
+            target=int(data["target"]),
+            clauses=tuple(
+                Clause(
+                    relation=c["relation"],
+                    refs=tuple(int(r) for r in c["refs"]),
+                    candidates=tuple(tuple(int(i) for i in s) for s in c["candidates"]),
+                )
+                for c in data["clauses"]
+            ),
+        )
+
+
+def clause_margins(program: Program, points: np.ndarray, layout: Layout) -> np.ndarray:
+    """Margin ``(C, P)`` of each clause for points ``(P, 2)``."""
+    radius = float(layout.radii[program.target])
+    return np.stack([relation_margin(c.relation, points, c.candidates, layout, radius) for c in program.clauses])
+
+
+def program_margin(program: Program, points: np.ndarray, layout: Layout) -> np.ndarray:
+    """Margin ``(P,)``: the smallest of the placement rules and every clause; > 0 means success."""
+    points = np.asarray(points, float).reshape(-1, 2)
+    rules = placement_margin(points, layout, program.target, float(layout.radii[program.target]))
+    return np.minimum(rules, clause_margins(program, points, layout).min(axis=0))
+
+
+def satisfied(program: Program, points: np.ndarray, layout: Layout) -> np.ndarray:
+    """Boolean ``(P,)``: which placements satisfy the whole program."""
+    return program_margin(program, points, layout) > 0.0
+
+
+def success(program: Program, points: np.ndarray, weights: np.ndarray, layout: Layout) -> float:
+    """Success of weighted particles ``(K, 2)``, ``(K,)``: the weight of those that satisfy the program."""
+    weights = np.asarray(weights, float).reshape(-1)
+    total = weights.sum()
+    if total <= 0:
+        raise ValueError("particle weights must have a positive sum")
+    return float(weights[satisfied(program, points, layout)].sum() / total)

@@ -1,0 +1,129 @@
+"""The workspace: a folder the user owns, holding ``paragon.toml``, one DuckDB database and files.
+
+Images, HIT batches, checkpoints and reports are files under the workspace that the database
+points to by relative path. ``resolve`` is the one way to turn such a path back into a file: it
+refuses any path that would leave the workspace, so paths read from data cannot escape it.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Iterator
+
+import duckdb
+import tomli_w
+
+from paragon_data import __version__
+from paragon_data.config import WorkspaceConfig, as_dict, load_config
+
+CONFIG_NAME = "paragon.toml"
+DB_NAME = "paragon.duckdb"
+FOLDERS = ("images", "hits", "checkpoints", "reports", "cache", "logs")
+SCHEMA_VERSION = "1"
+
+
+class WorkspaceError(RuntimeError):
+    """The workspace is missing, incomplete or asked to do something unsafe."""
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Paths of one workspace and its validated configuration."""
+
+    root: Path
+    config: WorkspaceConfig
+
+    @property
+    def config_path(self) -> Path:
+        return self.root / CONFIG_NAME
+
+    @property
+    def db_path(self) -> Path:
+        return self.root / DB_NAME
+
+    def resolve(self, relative: str | Path) -> Path:
+        """The absolute path of ``relative`` inside the workspace; refuses paths that leave it."""
+        candidate = (self.root / relative).resolve()
+        if candidate != self.root and self.root not in candidate.parents:
+            raise WorkspaceError(f"path {str(relative)!r} points outside the workspace {self.root}")
+        return candidate
+
+    def relative(self, path: Path) -> str:
+        """``path`` relative to the workspace root, with forward slashes (as stored in the database)."""
+        return self.resolve(path).relative_to(self.root).as_posix()
+
+    @contextmanager
+    def connect(self, read_only: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A connection to the workspace database, closed on exit."""
+        con = duckdb.connect(str(self.db_path), read_only=read_only)
+        try:
+            yield con
+        finally:
+            con.close()
+
+
+def init_workspace(root: Path) -> Workspace:
+    """Create (or complete) a workspace at ``root``; an existing config and database are kept."""
+    root = root.resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    for folder in FOLDERS:
+        (root / folder).mkdir(exist_ok=True)
+    config_path = root / CONFIG_NAME
+    if not config_path.exists():
+        atomic_write_text(config_path, default_config_text())
+    workspace = Workspace(root=root, config=load_config(config_path))
+    with workspace.connect() as con:
+        apply_schema(con)
+    return workspace
+
+
+def open_workspace(root: Path) -> Workspace:
+    """Open the workspace at ``root``, or say how to make one."""
+    root = root.resolve()
+    if not (root / CONFIG_NAME).is_file() or not (root / DB_NAME).is_file():
+        raise WorkspaceError(
+            f"{root} is not a paragon workspace (no {CONFIG_NAME} or {DB_NAME}); "
+            f"create one with: paragon-data init {root}"
+        )
+    workspace = Workspace(root=root, config=load_config(root / CONFIG_NAME))
+    with workspace.connect() as con:
+        apply_schema(con)
+    return workspace
+
+
+def apply_schema(con: duckdb.DuckDBPyConnection) -> None:
+    """Create missing tables and record the schema and package versions."""
+    con.execute(resources.files("paragon_data").joinpath("schema.sql").read_text(encoding="utf-8"))
+    con.execute(
+        "INSERT OR REPLACE INTO schema_info VALUES ('schema_version', ?), ('paragon_version', ?)",
+        [SCHEMA_VERSION, __version__],
+    )
+
+
+def default_config_text() -> str:
+    """The ``paragon.toml`` a new workspace starts with: every default, ready to edit."""
+    header = "# paragon workspace configuration: edit values, then re-run the stage.\n\n"
+    return header + tomli_w.dumps(as_dict(WorkspaceConfig()))
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` so that readers see the old file or the new one, never half."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temporary file beside ``path``, then rename it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,48 @@
+"""Shared fixtures: small workspaces and one small generated dataset reused across tests."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable
+
+import pytest
+
+os.environ["HF_HUB_OFFLINE"] = "1"  # nothing may reach the internet at run time
+
+from paragon_data.config import GenerateConfig  # noqa: E402
+from paragon_data.generate import GenerationSummary, run_generation  # noqa: E402
+from paragon_data.workspace import Workspace, init_workspace  # noqa: E402
+
+# Small images keep the suite fast; the categories and checks do not depend on resolution.
+SMALL = GenerateConfig(image_width=192, image_height=144, seed=7, test_fraction=0.4, ambiguous_fraction=0.4)
+
+
+@pytest.fixture
+def make_workspace(tmp_path: Path) -> Callable[..., Workspace]:
+    """Factory: a fresh workspace under the test's temporary folder."""
+    counter = iter(range(1000))
+
+    def make(name: str | None = None) -> Workspace:
+        return init_workspace(tmp_path / (name or f"ws{next(counter)}"))
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def small_config() -> GenerateConfig:
+    return SMALL
+
+
+@pytest.fixture(scope="session")
+def generated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Workspace, GenerationSummary]:
+    """One workspace with 48 generated scenes (two workers), shared by read-only tests."""
+    workspace = init_workspace(tmp_path_factory.mktemp("generated") / "ws")
+    summary = run_generation(workspace, SMALL, scenes=48, workers=2)
+    return workspace, summary
+
+
+def configured(**changes: object) -> GenerateConfig:
+    """The small test config with some values changed."""
+    return replace(SMALL, **changes)

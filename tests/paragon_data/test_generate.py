@@ -1,0 +1,251 @@
+"""``generate`` end to end on a small run: categories, correctness, images, determinism, resumption."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from paragon_data.camera import TABLE_TOP_Z, Camera
+from paragon_data.catalog import held_out_colours
+from paragon_data.generate import run_generation, run_id_for
+from paragon_data.programs import COMP_STAR_SIGNATURES, Program, clause_margins, program_margin
+from paragon_data.relations import Frame, Layout
+from paragon_data.render import decode_image
+from tests.conftest import configured
+
+ROWS_COMPARED = {
+    "objects": "SELECT * EXCLUDE (scene_id) FROM objects ORDER BY scene_id, obj_index",
+    "tasks": "SELECT * EXCLUDE (task_id, scene_id) FROM tasks ORDER BY task_id",
+    "instructions": "SELECT text FROM instructions ORDER BY task_id",
+    "boxes": "SELECT * EXCLUDE (image_id) FROM boxes ORDER BY image_id, obj_index",
+}
+
+
+def layout_from_db(con, scene_id: str) -> Layout:
+    """Rebuild the scene's layout from stored rows only, as any consumer of the database would."""
+    right, away, bounds = con.execute(
+        "SELECT frame_right, frame_away, workspace_bounds FROM scenes WHERE scene_id = ?", [scene_id]
+    ).fetchone()
+    objects = con.execute(
+        "SELECT x, y, footprint_radius FROM objects WHERE scene_id = ? ORDER BY obj_index", [scene_id]
+    ).fetchall()
+    return Layout(
+        centres=np.array([[x, y] for x, y, _ in objects]),
+        radii=np.array([r for _, _, r in objects]),
+        frame=Frame(right=tuple(right), away=tuple(away)),
+        bounds=tuple(bounds),
+    )
+
+
+def test_every_category_is_generated(generated) -> None:
+    workspace, summary = generated
+    assert summary.generated + summary.skipped == 48 and summary.generated >= 40
+    with workspace.connect(read_only=True) as con:
+        counts = dict(
+            con.execute(
+                "SELECT CASE WHEN comp_star THEN 'comp*' ELSE category END, count(*) FROM tasks GROUP BY 1"
+            ).fetchall()
+        )
+        ambiguous = con.execute("SELECT count(*) FROM tasks WHERE ambiguous").fetchone()[0]
+        n_relations = {row[0] for row in con.execute("SELECT DISTINCT n_relations FROM tasks").fetchall()}
+    assert counts.get("single", 0) > 0 and counts.get("comp", 0) > 0 and counts.get("comp*", 0) > 0
+    assert ambiguous > 0
+    assert n_relations == {1, 2, 3}
+
+
+def test_every_after_placement_satisfies_its_program(generated) -> None:
+    workspace, _ = generated
+    with workspace.connect(read_only=True) as con:
+        tasks = con.execute("SELECT task_id, scene_id, program, after_x, after_y, program_margin FROM tasks").fetchall()
+        for task_id, scene_id, program_json, x, y, stored_margin in tasks:
+            program = Program.from_json(program_json)
+            layout = layout_from_db(con, scene_id)
+            margin = program_margin(program, np.array([x, y]), layout)[0]
+            assert margin > 0, f"{task_id}: {program_json} fails at ({x:.3f}, {y:.3f})"
+            assert margin == pytest.approx(stored_margin)
+            clauses = con.execute(
+                "SELECT relation, margin FROM task_clauses WHERE task_id = ? ORDER BY clause_index", [task_id]
+            ).fetchall()
+            assert [c[0] for c in clauses] == list(program.relations)
+            np.testing.assert_allclose([c[1] for c in clauses], clause_margins(program, np.array([x, y]), layout)[:, 0])
+
+
+def test_ambiguous_tasks_reference_identical_objects(generated) -> None:
+    workspace, _ = generated
+    with workspace.connect(read_only=True) as con:
+        rows = con.execute(
+            "SELECT t.task_id, c.ref_1_candidates, i.text FROM tasks t JOIN task_clauses c USING (task_id) "
+            "JOIN instructions i USING (task_id) WHERE len(c.ref_1_candidates) > 1"
+        ).fetchall()
+        assert rows, "some clause references one of several identical objects"
+        for task_id, candidates, text in rows:
+            scene_id = task_id.rsplit("-", 1)[0]
+            ids = con.execute(
+                "SELECT DISTINCT catalog_id FROM objects WHERE scene_id = ? AND list_contains(?, obj_index)",
+                [scene_id, candidates],
+            ).fetchall()
+            assert len(ids) == 1, f"{task_id}: candidates {candidates} are not identical objects"
+
+
+def test_comp_star_and_held_out_colours_never_reach_training(generated) -> None:
+    workspace, _ = generated
+    with workspace.connect(read_only=True) as con:
+        train_signatures = {r[0] for r in con.execute("SELECT signature FROM tasks WHERE split = 'train'").fetchall()}
+        train_colours = {
+            r[0]
+            for r in con.execute(
+                "SELECT DISTINCT colour FROM objects JOIN scenes USING (scene_id) WHERE split = 'train'"
+            ).fetchall()
+        }
+        flagged = con.execute("SELECT bool_and(comp_star = list_contains(?, signature)) FROM tasks",
+                              [sorted(COMP_STAR_SIGNATURES)]).fetchone()[0]
+    assert not train_signatures & COMP_STAR_SIGNATURES
+    assert not train_colours & set(held_out_colours())
+    assert flagged
+
+
+def inside(box: tuple, u: float, v: float, slack: float = 4.0) -> bool:
+    x0, y0, x1, y1 = box[:4]
+    return x0 - slack <= u <= x1 + slack and y0 - slack <= v <= y1 + slack
+
+
+def test_images_are_rendered_and_boxes_match_the_stored_camera(generated) -> None:
+    """Boxes come from segmentation; the stored camera projects each object's place into its box.
+
+    An object partly hidden behind another can have its footprint centre outside the visible
+    box, so the check allows a few such cases and requires nearly all to match.
+    """
+    workspace, _ = generated
+    matched, missed = 0, []
+    with workspace.connect(read_only=True) as con:
+        images = con.execute(
+            "SELECT i.image_id, i.path, i.phase, i.width, i.height, s.camera, t.target_index, "
+            "t.after_x, t.after_y, s.scene_id FROM images i JOIN scenes s USING (scene_id) JOIN tasks t USING (task_id)"
+        ).fetchall()
+        assert len(images) == 2 * con.execute("SELECT count(*) FROM tasks").fetchone()[0]
+        for image_id, path, phase, width, height, camera_json, target, after_x, after_y, scene_id in images:
+            rgb = decode_image(workspace.resolve(path).read_bytes())
+            assert rgb.shape == (height, width, 3)
+            assert rgb.std() > 10, f"{path} looks blank"
+            camera = Camera.from_json(camera_json)
+            boxes = {
+                row[0]: row[1:]
+                for row in con.execute(
+                    "SELECT obj_index, x0, y0, x1, y1, pixels FROM boxes WHERE image_id = ?", [image_id]
+                ).fetchall()
+            }
+            places = {
+                index: (x, y)
+                for index, x, y in con.execute("SELECT obj_index, x, y FROM objects WHERE scene_id = ?", [scene_id]).fetchall()
+            }
+            if phase == "after":
+                places[target] = (after_x, after_y)
+            assert len(boxes) >= len(places) - 1, f"{image_id}: most objects are visible"
+            for index, box in boxes.items():
+                x0, y0, x1, y1, pixels = box
+                assert pixels > 0 and 0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height
+                u, v = camera.project(np.array([[*places[index], TABLE_TOP_Z]]))[0]
+                if inside(box, u, v):
+                    matched += 1
+                else:
+                    missed.append((image_id, index, box, (round(u), round(v))))
+    assert len(missed) <= 0.03 * (matched + len(missed)), missed
+
+
+def test_the_target_moves_between_before_and_after(generated) -> None:
+    workspace, _ = generated
+    with workspace.connect(read_only=True) as con:
+        rows = con.execute(
+            "SELECT b.path, a.path, sqrt((t.after_x - t.before_x)^2 + (t.after_y - t.before_y)^2) "
+            "FROM tasks t JOIN images b ON b.task_id = t.task_id AND b.phase = 'before' "
+            "JOIN images a ON a.task_id = t.task_id AND a.phase = 'after'"
+        ).fetchall()
+    for before, after, moved in rows:
+        assert moved > 0.04  # MIN_MOVE less what settling may take back
+        diff = np.abs(decode_image(workspace.resolve(before).read_bytes()).astype(int)
+                      - decode_image(workspace.resolve(after).read_bytes()).astype(int))
+        assert (diff.max(axis=2) > 40).sum() > 20, f"{after} shows no move"
+
+
+def table_rows(workspace) -> dict[str, list[tuple]]:
+    with workspace.connect(read_only=True) as con:
+        return {name: con.execute(sql).fetchall() for name, sql in ROWS_COMPARED.items()}
+
+
+def test_same_seed_same_data_whatever_the_worker_count(make_workspace) -> None:
+    config = configured(seed=11)
+    one, two = make_workspace("one"), make_workspace("two")
+    run_generation(one, config, scenes=6, workers=1)
+    run_generation(two, config, scenes=6, workers=2)
+    assert table_rows(one) == table_rows(two)
+    with one.connect(read_only=True) as con:
+        paths = [r[0] for r in con.execute("SELECT path FROM images").fetchall()]
+    for path in paths:
+        a = decode_image(one.resolve(path).read_bytes()).astype(int)
+        b = decode_image(two.resolve(path).read_bytes()).astype(int)
+        assert np.abs(a - b).mean() < 0.5, path
+    other = make_workspace("other")
+    run_generation(other, configured(seed=12), scenes=6, workers=1)
+    assert table_rows(other)["tasks"] != table_rows(one)["tasks"]
+
+
+def test_rerun_adds_nothing_and_growing_a_run_keeps_old_scenes(make_workspace) -> None:
+    workspace = make_workspace()
+    config = configured(seed=13)
+    first = run_generation(workspace, config, scenes=4)
+    rows = table_rows(workspace)
+    again = run_generation(workspace, config, scenes=4)
+    assert again.generated == 0 and again.skipped == 0 and again.already_done == 4
+    assert table_rows(workspace) == rows
+    grown = run_generation(workspace, config, scenes=6)
+    assert grown.already_done == 4 and grown.generated + grown.skipped == 2
+    with workspace.connect(read_only=True) as con:
+        assert con.execute("SELECT count(*), count(DISTINCT scene_index) FROM scenes").fetchone()[0] == (
+            first.generated + grown.generated
+        )
+        stored = con.execute("SELECT seed, config FROM generation_runs WHERE run_id = ?", [run_id_for(config)]).fetchone()
+    assert stored[0] == 13 and '"seed": 13' in stored[1]
+
+
+def test_impossible_programs_are_skipped_and_counted(make_workspace) -> None:
+    workspace = make_workspace()
+    config = configured(seed=14, placement_candidates=1, max_program_tries=2, placement_margin=0.05)
+    summary = run_generation(workspace, config, scenes=4)
+    with workspace.connect(read_only=True) as con:
+        skips = con.execute("SELECT reason, programs_infeasible FROM generation_skips").fetchall()
+        infeasible_on_tasks = con.execute("SELECT coalesce(sum(programs_infeasible), 0) FROM tasks").fetchone()[0]
+    assert summary.skipped == len(skips) > 0
+    assert all(reason == "no feasible, stable program" and count >= 1 for reason, count in skips)
+    assert sum(count for _, count in skips) + infeasible_on_tasks > 0
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_to_the_same_data(make_workspace, tmp_path: Path) -> None:
+    """Kill ``paragon-data generate`` after its first commit, run it again, and compare with an uninterrupted run."""
+    killed, clean = make_workspace("killed"), make_workspace("clean")
+    for ws in (killed, clean):
+        ws.config_path.write_text("[generate]\nseed = 21\nimage_width = 160\nimage_height = 120\n")
+    command = [sys.executable, "-m", "paragon_data", "generate", "-w", str(killed.root), "--scenes", "40"]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 120
+    images = killed.root / "images"
+    while len(list(images.rglob("*.jpg"))) < 2 * 30 and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.1)
+    assert process.poll() is None, "the run finished before it could be interrupted"
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run(
+        [sys.executable, "-m", "paragon_data", "generate", "-w", str(clean.root), "--scenes", "40"],
+        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    assert table_rows(killed) == table_rows(clean)
+    with killed.connect(read_only=True) as con:
+        assert con.execute("SELECT count(*) = count(DISTINCT scene_index) FROM scenes").fetchone()[0]
