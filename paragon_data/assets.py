@@ -293,9 +293,7 @@ def _bowl(scale: float) -> _Recipe:
         phi = 2 * math.pi * k / _BOWL_WALLS
         orn = _quat_mul(_yaw_quat(phi), _rpy_quat((0.0, tilt, 0.0)))
         pos = (r_mid * math.cos(phi), r_mid * math.sin(phi), h / 2)
-        parts.append(
-            _Part(p.GEOM_BOX, {"halfExtents": (t / 2, width / 2, slant / 2)}, pos, orn)
-        )
+        parts.append(_Part(p.GEOM_BOX, {"halfExtents": (t / 2, width / 2, slant / 2)}, pos, orn))
     return _Recipe(parts, [_lathe_visual(_BOWL_PROFILE, scale)])
 
 
@@ -496,9 +494,7 @@ def _recipe(shape: str, scale: float) -> _Recipe:
     if family == "proc":
         builder = _PROC_BUILDERS.get(name)
         if builder is None:
-            raise KeyError(
-                f"unknown procedural shape {name!r}; known: {', '.join(procedural_shapes())}"
-            )
+            raise KeyError(f"unknown procedural shape {name!r}; known: {', '.join(procedural_shapes())}")
         return builder(scale)
     raise ValueError(f"shape key must start with 'urdf:' or 'proc:', got {shape!r}")
 

@@ -165,32 +165,93 @@ def held_out_colours() -> frozenset[str]:
 _M = "medium"
 
 _KIND_TABLE: tuple[KindInfo, ...] = (
-    KindInfo("mug", "urdf:objects/mug.urdf", ((_M, 1.0),), ("coffee mug",), "mugs",
-             (0.0860, 0.1256, 0.1040), 0.0630, 0.30),
-    KindInfo("duck", "urdf:duck_vhacd.urdf", ((_M, 1.0),), ("rubber duck", "duckie"), "ducks",
-             (0.0867, 0.0620, 0.0814), 0.0450, 0.05),
-    KindInfo("teddy bear", "urdf:teddy_vhacd.urdf", ((_M, 1.0),), ("teddy", "bear", "plush toy"),
-             "teddy bears", (0.0801, 0.0667, 0.0972), 0.0410, 0.15),
-    KindInfo("block", "urdf:cube_small.urdf", (("small", 1.0), ("large", 1.6)),
-             ("cube", "brick"), "blocks", (0.0500, 0.0500, 0.0500), 0.0354, 0.10),
-    KindInfo("lego brick", "urdf:lego/lego.urdf", ((_M, 1.5),), ("lego", "toy brick"),
-             "lego bricks", (0.0320, 0.0320, 0.0230), 0.0227, 0.01),
-    KindInfo("jenga block", "urdf:jenga/jenga.urdf", ((_M, 1.0),), ("jenga piece",),
-             "jenga blocks", (0.1500, 0.0500, 0.0300), 0.0791, 0.05),
-    KindInfo("ball", "urdf:sphere_small.urdf", (("small", 1.0), ("large", 1.5)),
-             ("sphere",), "balls", (0.0600, 0.0600, 0.0600), 0.0300, 0.06),
-    KindInfo("plate", "proc:plate", ((_M, 1.0),), ("dinner plate",), "plates",
-             (0.1840, 0.1840, 0.0220), 0.0920, 0.35),
-    KindInfo("bowl", "proc:bowl", (("small", 0.8), ("large", 1.2)), ("dish",), "bowls",
-             (0.1400, 0.1400, 0.0627), 0.0715, 0.25),
-    KindInfo("cup", "proc:cup", ((_M, 1.0),), ("beaker", "tumbler"), "cups",
-             (0.0740, 0.0740, 0.0990), 0.0370, 0.15),
-    KindInfo("box", "proc:box", (("small", 0.8), ("large", 1.3)), ("carton", "crate"), "boxes",
-             (0.1000, 0.0700, 0.0500), 0.0611, 0.15),
-    KindInfo("can", "proc:can", ((_M, 1.0),), ("cylinder", "tin"), "cans",
-             (0.0660, 0.0660, 0.1200), 0.0330, 0.35),
-    KindInfo("cone", "proc:cone", ((_M, 1.0),), ("traffic cone",), "cones",
-             (0.0840, 0.0840, 0.0940), 0.0420, 0.10),
+    KindInfo(
+        "mug", "urdf:objects/mug.urdf", ((_M, 1.0),), ("coffee mug",), "mugs", (0.0860, 0.1256, 0.1040), 0.0630, 0.30
+    ),
+    KindInfo(
+        "duck",
+        "urdf:duck_vhacd.urdf",
+        ((_M, 1.0),),
+        ("rubber duck", "duckie"),
+        "ducks",
+        (0.0867, 0.0620, 0.0814),
+        0.0450,
+        0.05,
+    ),
+    KindInfo(
+        "teddy bear",
+        "urdf:teddy_vhacd.urdf",
+        ((_M, 1.0),),
+        ("teddy", "bear", "plush toy"),
+        "teddy bears",
+        (0.0801, 0.0667, 0.0972),
+        0.0410,
+        0.15,
+    ),
+    KindInfo(
+        "block",
+        "urdf:cube_small.urdf",
+        (("small", 1.0), ("large", 1.6)),
+        ("cube", "brick"),
+        "blocks",
+        (0.0500, 0.0500, 0.0500),
+        0.0354,
+        0.10,
+    ),
+    KindInfo(
+        "lego brick",
+        "urdf:lego/lego.urdf",
+        ((_M, 1.5),),
+        ("lego", "toy brick"),
+        "lego bricks",
+        (0.0320, 0.0320, 0.0230),
+        0.0227,
+        0.01,
+    ),
+    KindInfo(
+        "jenga block",
+        "urdf:jenga/jenga.urdf",
+        ((_M, 1.0),),
+        ("jenga piece",),
+        "jenga blocks",
+        (0.1500, 0.0500, 0.0300),
+        0.0791,
+        0.05,
+    ),
+    KindInfo(
+        "ball",
+        "urdf:sphere_small.urdf",
+        (("small", 1.0), ("large", 1.5)),
+        ("sphere",),
+        "balls",
+        (0.0600, 0.0600, 0.0600),
+        0.0300,
+        0.06,
+    ),
+    KindInfo("plate", "proc:plate", ((_M, 1.0),), ("dinner plate",), "plates", (0.1840, 0.1840, 0.0220), 0.0920, 0.35),
+    KindInfo(
+        "bowl",
+        "proc:bowl",
+        (("small", 0.8), ("large", 1.2)),
+        ("dish",),
+        "bowls",
+        (0.1400, 0.1400, 0.0627),
+        0.0715,
+        0.25,
+    ),
+    KindInfo("cup", "proc:cup", ((_M, 1.0),), ("beaker", "tumbler"), "cups", (0.0740, 0.0740, 0.0990), 0.0370, 0.15),
+    KindInfo(
+        "box",
+        "proc:box",
+        (("small", 0.8), ("large", 1.3)),
+        ("carton", "crate"),
+        "boxes",
+        (0.1000, 0.0700, 0.0500),
+        0.0611,
+        0.15,
+    ),
+    KindInfo("can", "proc:can", ((_M, 1.0),), ("cylinder", "tin"), "cans", (0.0660, 0.0660, 0.1200), 0.0330, 0.35),
+    KindInfo("cone", "proc:cone", ((_M, 1.0),), ("traffic cone",), "cones", (0.0840, 0.0840, 0.0940), 0.0420, 0.10),
 )
 
 KINDS: Mapping[str, KindInfo] = MappingProxyType({k.kind: k for k in _KIND_TABLE})
@@ -217,7 +278,7 @@ def _catalog_id(kind: str, colour_name: str, size: str) -> str:
 
 
 def _display_name(info: KindInfo, colour_name: str, size: str) -> str:
-    """"silver mug"; the size word only when the kind comes in several sizes."""
+    """ "silver mug"; the size word only when the kind comes in several sizes."""
     if len(info.sizes) > 1:
         return f"{size} {colour_name} {info.kind}"
     return f"{colour_name} {info.kind}"
@@ -243,10 +304,7 @@ def _make_spec(info: KindInfo, col: Colour, size: str, scale: float) -> ObjectSp
 
 def _build_catalog() -> tuple[ObjectSpec, ...]:
     return tuple(
-        _make_spec(info, col, size, scale)
-        for info in _KIND_TABLE
-        for size, scale in info.sizes
-        for col in PALETTE
+        _make_spec(info, col, size, scale) for info in _KIND_TABLE for size, scale in info.sizes for col in PALETTE
     )
 
 
@@ -261,8 +319,7 @@ def spec(catalog_id: str) -> ObjectSpec:
         return _BY_ID[catalog_id]
     except KeyError:
         raise KeyError(
-            f"no catalog entry {catalog_id!r}; ids look like 'kind-colour-size', "
-            f"e.g. {CATALOG[0].catalog_id!r}"
+            f"no catalog entry {catalog_id!r}; ids look like 'kind-colour-size', e.g. {CATALOG[0].catalog_id!r}"
         ) from None
 
 

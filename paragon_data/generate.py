@@ -88,7 +88,9 @@ def scene_id_for(run_id: str, index: int) -> str:
 
 def image_path(run_id: str, index: int, phase: str, config: GenerateConfig) -> str:
     """Relative path of an image: sharded folders of ``shard_size`` scenes each."""
-    return f"images/{run_id}/{index // config.shard_size:04d}/{scene_id_for(run_id, index)}-{phase}.{config.image_format}"
+    return (
+        f"images/{run_id}/{index // config.shard_size:04d}/{scene_id_for(run_id, index)}-{phase}.{config.image_format}"
+    )
 
 
 def layout_of(plan: ScenePlan, centres: np.ndarray) -> Layout:
@@ -179,8 +181,14 @@ def generate_scene(sim: Simulator, config: GenerateConfig, run_id: str, index: i
         image_id = f"{task_id}-{phase}"
         rows["images"].append(
             dict(
-                image_id=image_id, scene_id=scene_id, task_id=task_id, phase=phase, path=paths[phase],
-                width=plan.camera.width, height=plan.camera.height, renderer=sim.renderer,
+                image_id=image_id,
+                scene_id=scene_id,
+                task_id=task_id,
+                phase=phase,
+                path=paths[phase],
+                width=plan.camera.width,
+                height=plan.camera.height,
+                renderer=sim.renderer,
                 render_ms=frame.milliseconds,
             )
         )
@@ -188,8 +196,12 @@ def generate_scene(sim: Simulator, config: GenerateConfig, run_id: str, index: i
             rows["boxes"].append(dict(image_id=image_id, **box.__dict__))
     rows["instructions"] = [
         dict(
-            instruction_id=f"{task_id}-template", task_id=task_id, text=text, source="template",
-            seed=config.seed, created_at=_now(),
+            instruction_id=f"{task_id}-template",
+            task_id=task_id,
+            text=text,
+            source="template",
+            seed=config.seed,
+            created_at=_now(),
         )
     ]
     return SceneResult(index=index, rows=rows, generated=True, category=_category_tag(program))
@@ -209,24 +221,51 @@ def _now() -> datetime:
 
 
 def scene_rows(
-    plan: ScenePlan, config: GenerateConfig, run_id: str, index: int, layout: Layout,
-    poses: list[tuple[np.ndarray, np.ndarray]], settle_steps: int, target: int,
+    plan: ScenePlan,
+    config: GenerateConfig,
+    run_id: str,
+    index: int,
+    layout: Layout,
+    poses: list[tuple[np.ndarray, np.ndarray]],
+    settle_steps: int,
+    target: int,
 ) -> dict[str, list[dict]]:
     """The ``scenes`` and ``objects`` rows of a settled scene."""
     scene_id = scene_id_for(run_id, index)
     scene = dict(
-        scene_id=scene_id, run_id=run_id, scene_index=index, seed=config.seed, split=plan.split,
-        n_objects=len(plan.objects), ambiguous=plan.ambiguous, table_rgba=list(plan.table_rgba),
-        light_direction=list(plan.lighting.direction), light_color=list(plan.lighting.color),
-        camera=plan.camera.to_json(), frame_right=list(layout.frame.right), frame_away=list(layout.frame.away),
-        workspace_bounds=list(layout.bounds), settle_steps=settle_steps, created_at=_now(),
+        scene_id=scene_id,
+        run_id=run_id,
+        scene_index=index,
+        seed=config.seed,
+        split=plan.split,
+        n_objects=len(plan.objects),
+        ambiguous=plan.ambiguous,
+        table_rgba=list(plan.table_rgba),
+        light_direction=list(plan.lighting.direction),
+        light_color=list(plan.lighting.color),
+        camera=plan.camera.to_json(),
+        frame_right=list(layout.frame.right),
+        frame_away=list(layout.frame.away),
+        workspace_bounds=list(layout.bounds),
+        settle_steps=settle_steps,
+        created_at=_now(),
     )
     objects = [
         dict(
-            scene_id=scene_id, obj_index=i, catalog_id=spec.catalog_id, kind=spec.kind, colour=spec.colour,
-            size=spec.size, name=spec.name, x=float(layout.centres[i][0]), y=float(layout.centres[i][1]),
-            z=float(poses[i][0][2]), orientation=poses[i][1].tolist(), footprint_radius=spec.footprint_radius,
-            dims=list(spec.dims), is_target=i == target,
+            scene_id=scene_id,
+            obj_index=i,
+            catalog_id=spec.catalog_id,
+            kind=spec.kind,
+            colour=spec.colour,
+            size=spec.size,
+            name=spec.name,
+            x=float(layout.centres[i][0]),
+            y=float(layout.centres[i][1]),
+            z=float(poses[i][0][2]),
+            orientation=poses[i][1].tolist(),
+            footprint_radius=spec.footprint_radius,
+            dims=list(spec.dims),
+            is_target=i == target,
         )
         for i, spec in enumerate(plan.objects)
     ]
@@ -234,23 +273,47 @@ def scene_rows(
 
 
 def task_row(
-    plan: ScenePlan, program: Program, layout: Layout, placed: np.ndarray,
-    after_pose: tuple[np.ndarray, np.ndarray], infeasible: int, unstable: int, task_id: str, scene_id: str,
+    plan: ScenePlan,
+    program: Program,
+    layout: Layout,
+    placed: np.ndarray,
+    after_pose: tuple[np.ndarray, np.ndarray],
+    infeasible: int,
+    unstable: int,
+    task_id: str,
+    scene_id: str,
 ) -> dict:
     """The ``tasks`` row: the program as JSON and as typed columns, positions in metres and pixels."""
     before = layout.centres[program.target]
     (bu, bv), (au, av) = plan.camera.project(np.array([[*before, TABLE_TOP_Z], [*placed, TABLE_TOP_Z]]))
     relations = list(program.relations) + [None] * (3 - len(program.clauses))
     return dict(
-        task_id=task_id, scene_id=scene_id, target_index=program.target, program=program.to_json(),
-        n_relations=len(program.clauses), relation_1=relations[0], relation_2=relations[1],
-        relation_3=relations[2], signature=program.signature, category=program.category,
-        comp_star=program.comp_star, ambiguous=program.ambiguous, split=plan.split,
-        before_x=float(before[0]), before_y=float(before[1]), after_x=float(placed[0]), after_y=float(placed[1]),
-        after_z=float(after_pose[0][2]), after_orientation=after_pose[1].tolist(),
-        before_u=float(bu), before_v=float(bv), after_u=float(au), after_v=float(av),
+        task_id=task_id,
+        scene_id=scene_id,
+        target_index=program.target,
+        program=program.to_json(),
+        n_relations=len(program.clauses),
+        relation_1=relations[0],
+        relation_2=relations[1],
+        relation_3=relations[2],
+        signature=program.signature,
+        category=program.category,
+        comp_star=program.comp_star,
+        ambiguous=program.ambiguous,
+        split=plan.split,
+        before_x=float(before[0]),
+        before_y=float(before[1]),
+        after_x=float(placed[0]),
+        after_y=float(placed[1]),
+        after_z=float(after_pose[0][2]),
+        after_orientation=after_pose[1].tolist(),
+        before_u=float(bu),
+        before_v=float(bv),
+        after_u=float(au),
+        after_v=float(av),
         program_margin=float(program_margin(program, placed, layout)[0]),
-        programs_infeasible=infeasible, placements_unstable=unstable,
+        programs_infeasible=infeasible,
+        placements_unstable=unstable,
     )
 
 
@@ -262,9 +325,14 @@ def clause_rows(program: Program, placed: np.ndarray, layout: Layout, task_id: s
         two = len(clause.refs) == 2
         rows.append(
             dict(
-                task_id=task_id, clause_index=k, relation=clause.relation, ref_1=clause.refs[0],
-                ref_2=clause.refs[1] if two else None, ref_1_candidates=list(clause.candidates[0]),
-                ref_2_candidates=list(clause.candidates[1]) if two else None, margin=float(margin),
+                task_id=task_id,
+                clause_index=k,
+                relation=clause.relation,
+                ref_1=clause.refs[0],
+                ref_2=clause.refs[1] if two else None,
+                ref_1_candidates=list(clause.candidates[0]),
+                ref_2_candidates=list(clause.candidates[1]) if two else None,
+                margin=float(margin),
             )
         )
     return rows
@@ -319,7 +387,8 @@ def pending_indices(con, run_id: str, count: int) -> list[int]:
     done = {
         row[0]
         for row in con.execute(
-            "SELECT scene_index FROM scenes WHERE run_id = ? UNION SELECT scene_index FROM generation_skips WHERE run_id = ?",
+            "SELECT scene_index FROM scenes WHERE run_id = ? "
+            "UNION SELECT scene_index FROM generation_skips WHERE run_id = ?",
             [run_id, run_id],
         ).fetchall()
     }
@@ -330,7 +399,8 @@ def record_run(con, run_id: str, config: GenerateConfig, count: int) -> None:
     """Store the run's seed and resolved config once; remember the largest scene count asked for."""
     con.execute(
         """INSERT INTO generation_runs VALUES (?, ?, ?, ?, ?, ?)
-           ON CONFLICT (run_id) DO UPDATE SET scenes_requested = greatest(scenes_requested, excluded.scenes_requested)""",
+           ON CONFLICT (run_id) DO UPDATE
+           SET scenes_requested = greatest(scenes_requested, excluded.scenes_requested)""",
         [run_id, config.seed, json.dumps(as_dict(config), sort_keys=True), __version__, _now(), count],
     )
 
@@ -376,8 +446,14 @@ def run_generation(
                 on_result(result)
         _commit(con, buffer)
     return GenerationSummary(
-        run_id=run_id, requested=scenes, already_done=scenes - len(todo), generated=generated, skipped=skipped,
-        seconds=time.perf_counter() - start, renderer=renderer, categories=categories,
+        run_id=run_id,
+        requested=scenes,
+        already_done=scenes - len(todo),
+        generated=generated,
+        skipped=skipped,
+        seconds=time.perf_counter() - start,
+        renderer=renderer,
+        categories=categories,
     )
 
 

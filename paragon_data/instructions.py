@@ -231,9 +231,7 @@ def describe(objects: Sequence[ObjectLike], members: Sequence[int]) -> Descripti
             singular, many = _words(objects[first], attributes)
             return Description(singular=singular, plural=many, matches=wanted)
     names = ", ".join(f"{i}:{objects[i].catalog_id}" for i in wanted)
-    raise ValueError(
-        f"objects [{names}] cannot be described apart from the rest of the scene by kind, colour and size"
-    )
+    raise ValueError(f"objects [{names}] cannot be described apart from the rest of the scene by kind, colour and size")
 
 
 def copies_of(objects: Sequence[ObjectLike], index: int) -> tuple[int, ...]:

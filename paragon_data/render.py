@@ -41,7 +41,11 @@ def boxes_from_segmentation(segmentation: np.ndarray, body_ids: Sequence[int]) -
 
 def encode_image(rgb: np.ndarray, image_format: str) -> bytes:
     """JPEG or PNG bytes of an RGB image ``(H, W, 3)`` uint8."""
-    params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if image_format == "jpg" else [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]
+    params = (
+        [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+        if image_format == "jpg"
+        else [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]
+    )
     ok, data = cv2.imencode(f".{image_format}", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
     if not ok:
         raise RuntimeError(f"OpenCV could not encode the image as {image_format}")

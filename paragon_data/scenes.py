@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from paragon_data.camera import Camera, sample_camera
-from paragon_data.catalog import ObjectSpec, specs_for, seen_colours
+from paragon_data.catalog import ObjectSpec, seen_colours, specs_for
 from paragon_data.config import GenerateConfig
 from paragon_data.sim import Lighting
 
@@ -111,5 +111,7 @@ def sample_scene(rng: np.random.Generator, config: GenerateConfig) -> ScenePlan 
         split=split,
         table_rgba=TABLE_TINTS[int(rng.integers(len(TABLE_TINTS)))],
         lighting=sample_lighting(rng),
-        camera=sample_camera(rng, config.image_width, config.image_height, config.camera_jitter_m, config.camera_jitter_deg),
+        camera=sample_camera(
+            rng, config.image_width, config.image_height, config.camera_jitter_m, config.camera_jitter_deg
+        ),
     )

@@ -34,7 +34,7 @@ class Lighting:
 
 
 @dataclass
-class Frame:
+class View:
     """One rendered view: ``rgb`` (H, W, 3) uint8, ``segmentation`` (H, W) body ids (-1: background)."""
 
     rgb: np.ndarray
@@ -64,7 +64,9 @@ class Simulator:
         if plugin >= 0:
             p.unloadPlugin(plugin, physicsClientId=self.client)
         if wanted == "egl":
-            raise RuntimeError("the EGL renderer plugin did not load or rendered a blank image; use renderer='auto' or 'tiny'")
+            raise RuntimeError(
+                "the EGL renderer plugin did not load or rendered a blank image; use renderer='auto' or 'tiny'"
+            )
         return "tiny"
 
     def _egl_renders(self) -> bool:
@@ -73,8 +75,12 @@ class Simulator:
         body = p.createMultiBody(0, -1, shape, [0, 0, 0], physicsClientId=self.client)
         camera = Camera((0, -1, 0.5), (0, 0, 0), (0, 0, 1), 60.0, 32, 32)
         _, _, _, _, seg = p.getCameraImage(
-            32, 32, camera.view_matrix(), camera.projection_matrix(),
-            renderer=p.ER_BULLET_HARDWARE_OPENGL, physicsClientId=self.client,
+            32,
+            32,
+            camera.view_matrix(),
+            camera.projection_matrix(),
+            renderer=p.ER_BULLET_HARDWARE_OPENGL,
+            physicsClientId=self.client,
         )
         ok = bool((np.asarray(seg) == body).any())
         p.resetSimulation(physicsClientId=self.client)
@@ -145,7 +151,7 @@ class Simulator:
     def discard(self, state: int) -> None:
         p.removeState(state, physicsClientId=self.client)
 
-    def render(self, camera: Camera, light: Lighting) -> Frame:
+    def render(self, camera: Camera, light: Lighting) -> View:
         """RGB and per-body segmentation from ``camera``."""
         start = time.perf_counter()
         renderer = p.ER_BULLET_HARDWARE_OPENGL if self.renderer == "egl" else p.ER_TINY_RENDERER
@@ -162,7 +168,7 @@ class Simulator:
         )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
         segmentation = np.asarray(seg, dtype=np.int32).reshape(height, width)
-        return Frame(rgb=rgb, segmentation=segmentation, milliseconds=(time.perf_counter() - start) * 1000.0)
+        return View(rgb=rgb, segmentation=segmentation, milliseconds=(time.perf_counter() - start) * 1000.0)
 
     def close(self) -> None:
         if p.isConnected(self.client):

@@ -26,7 +26,9 @@ def generate(
 
     ws = load_workspace(workspace)
     with user_errors():
-        config = with_overrides(ws.config.generate, seed=seed, renderer=renderer, image_width=width, image_height=height)
+        config = with_overrides(
+            ws.config.generate, seed=seed, renderer=renderer, image_width=width, image_height=height
+        )
     columns = (TextColumn("generating"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
     with Progress(*columns, console=console, transient=False) as progress:
         bar = progress.add_task("scenes", total=None)

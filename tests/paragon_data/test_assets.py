@@ -206,9 +206,7 @@ def _top_patch(cid: int, xy: tuple[float, float], z: float) -> np.ndarray:
     eye, target = [xy[0], xy[1], z + 0.3], [xy[0], xy[1], z]
     view = p.computeViewMatrix(eye, target, [0, 1, 0], physicsClientId=cid)
     proj = p.computeProjectionMatrixFOV(10, 1.0, 0.05, 2.0, physicsClientId=cid)
-    _, _, rgb, _, _ = p.getCameraImage(
-        32, 32, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=cid
-    )
+    _, _, rgb, _, _ = p.getCameraImage(32, 32, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=cid)
     img = np.reshape(np.asarray(rgb, dtype=np.uint8), (32, 32, 4))[:, :, :3]
     return img[12:20, 12:20].reshape(-1, 3).astype(float)
 

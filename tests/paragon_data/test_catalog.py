@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import dataclasses
 import math
 from pathlib import Path
 
@@ -173,8 +174,21 @@ def test_kind_synonyms_and_plural():
 
 
 def test_required_kinds_present():
-    required = {"mug", "duck", "teddy bear", "block", "lego brick", "jenga block", "ball",
-                "plate", "bowl", "cup", "box", "can", "cone"}
+    required = {
+        "mug",
+        "duck",
+        "teddy bear",
+        "block",
+        "lego brick",
+        "jenga block",
+        "ball",
+        "plate",
+        "bowl",
+        "cup",
+        "box",
+        "can",
+        "cone",
+    }
     assert required <= set(KINDS)
     urdf = {k for k, v in KINDS.items() if v.shape.startswith("urdf:")}
     proc = {k for k, v in KINDS.items() if v.shape.startswith("proc:")}
@@ -185,7 +199,7 @@ def test_required_kinds_present():
 def test_specs_are_frozen():
     s = CATALOG[0]
     assert isinstance(s, ObjectSpec)
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         s.colour = "pink"  # type: ignore[misc]
 
 

@@ -92,6 +92,7 @@ def test_ambiguous_tasks_reference_identical_objects(generated) -> None:
                 [scene_id, candidates],
             ).fetchall()
             assert len(ids) == 1, f"{task_id}: candidates {candidates} are not identical objects"
+            assert any(form in text for form in ("a ", "an ", "one of", "any of", "either of", "two ")), text
 
 
 def test_comp_star_and_held_out_colours_never_reach_training(generated) -> None:
@@ -104,8 +105,9 @@ def test_comp_star_and_held_out_colours_never_reach_training(generated) -> None:
                 "SELECT DISTINCT colour FROM objects JOIN scenes USING (scene_id) WHERE split = 'train'"
             ).fetchall()
         }
-        flagged = con.execute("SELECT bool_and(comp_star = list_contains(?, signature)) FROM tasks",
-                              [sorted(COMP_STAR_SIGNATURES)]).fetchone()[0]
+        flagged = con.execute(
+            "SELECT bool_and(comp_star = list_contains(?, signature)) FROM tasks", [sorted(COMP_STAR_SIGNATURES)]
+        ).fetchone()[0]
     assert not train_signatures & COMP_STAR_SIGNATURES
     assert not train_colours & set(held_out_colours())
     assert flagged
@@ -143,7 +145,9 @@ def test_images_are_rendered_and_boxes_match_the_stored_camera(generated) -> Non
             }
             places = {
                 index: (x, y)
-                for index, x, y in con.execute("SELECT obj_index, x, y FROM objects WHERE scene_id = ?", [scene_id]).fetchall()
+                for index, x, y in con.execute(
+                    "SELECT obj_index, x, y FROM objects WHERE scene_id = ?", [scene_id]
+                ).fetchall()
             }
             if phase == "after":
                 places[target] = (after_x, after_y)
@@ -169,8 +173,10 @@ def test_the_target_moves_between_before_and_after(generated) -> None:
         ).fetchall()
     for before, after, moved in rows:
         assert moved > 0.04  # MIN_MOVE less what settling may take back
-        diff = np.abs(decode_image(workspace.resolve(before).read_bytes()).astype(int)
-                      - decode_image(workspace.resolve(after).read_bytes()).astype(int))
+        diff = np.abs(
+            decode_image(workspace.resolve(before).read_bytes()).astype(int)
+            - decode_image(workspace.resolve(after).read_bytes()).astype(int)
+        )
         assert (diff.max(axis=2) > 40).sum() > 20, f"{after} shows no move"
 
 
@@ -210,7 +216,9 @@ def test_rerun_adds_nothing_and_growing_a_run_keeps_old_scenes(make_workspace) -
         assert con.execute("SELECT count(*), count(DISTINCT scene_index) FROM scenes").fetchone()[0] == (
             first.generated + grown.generated
         )
-        stored = con.execute("SELECT seed, config FROM generation_runs WHERE run_id = ?", [run_id_for(config)]).fetchone()
+        stored = con.execute(
+            "SELECT seed, config FROM generation_runs WHERE run_id = ?", [run_id_for(config)]
+        ).fetchone()
     assert stored[0] == 13 and '"seed": 13' in stored[1]
 
 
@@ -244,7 +252,9 @@ def test_a_killed_run_resumes_to_the_same_data(make_workspace, tmp_path: Path) -
     subprocess.run(command, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     subprocess.run(
         [sys.executable, "-m", "paragon_data", "generate", "-w", str(clean.root), "--scenes", "40"],
-        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        check=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     assert table_rows(killed) == table_rows(clean)
     with killed.connect(read_only=True) as con:

@@ -59,7 +59,9 @@ def make_layout(
     )
 
 
-def margin1(relation: str, point: tuple[float, float], layout: Layout, ref: int = 0, target_radius: float = 0.03) -> float:
+def margin1(
+    relation: str, point: tuple[float, float], layout: Layout, ref: int = 0, target_radius: float = 0.03
+) -> float:
     """Margin of one point against one unambiguous reference."""
     out = relation_margin(relation, np.array([point]), [(ref,)], layout, target_radius)
     assert out.shape == (1,)
