@@ -14,7 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing as mp
-import os
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -28,6 +27,7 @@ from paragon_data import __version__
 from paragon_data.camera import TABLE_TOP_Z
 from paragon_data.config import GenerateConfig, as_dict
 from paragon_data.instructions import synthesize
+from paragon_data.native import native_output_to
 from paragon_data.programs import Program, clause_margins, program_margin
 from paragon_data.relations import Frame, Layout
 from paragon_data.render import boxes_from_segmentation, encode_image
@@ -344,16 +344,7 @@ _WORKER: dict = {}
 
 
 def _init_worker(config: GenerateConfig, run_id: str, root: str) -> None:
-    """Pool initializer: each worker process owns one simulator for its whole life.
-
-    PyBullet and its EGL plugin print from native code; a worker sends that to a log file in
-    the workspace so that the terminal shows only the progress bar.
-    """
-    log = Path(root) / "logs" / f"generate-{run_id}.log"
-    log.parent.mkdir(parents=True, exist_ok=True)
-    handle = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-    os.dup2(handle, 1)
-    os.dup2(handle, 2)
+    """Pool initializer: each worker process owns one simulator for its whole life."""
     _WORKER.update(sim=Simulator(config.renderer), config=config, run_id=run_id, root=Path(root))
 
 
@@ -368,7 +359,9 @@ def scene_results(
     if not indices:
         return
     context = mp.get_context("spawn")  # a fresh interpreter per worker: no inherited DuckDB or GL state
-    with context.Pool(workers, initializer=_init_worker, initargs=(config, run_id, str(root))) as pool:
+    with native_output_to(root / "logs" / f"generate-{run_id}.log"):  # workers print from C: to a log
+        pool = context.Pool(workers, initializer=_init_worker, initargs=(config, run_id, str(root)))
+    with pool:
         yield from pool.imap_unordered(_work, indices, chunksize=1)
 
 

@@ -22,7 +22,10 @@ def generate(
     height: Annotated[Optional[int], typer.Option(help="Image height in pixels.")] = None,
 ) -> None:
     """Generate scenes with one placement task each. Re-running the same command resumes it."""
-    from paragon_data.generate import run_generation  # imports PyBullet, which prints on import
+    from paragon_data.native import native_output_to
+
+    with native_output_to(None):  # PyBullet prints its build time from C on import
+        from paragon_data.generate import run_generation
 
     ws = load_workspace(workspace)
     with user_errors():
