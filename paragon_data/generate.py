@@ -32,7 +32,7 @@ from paragon_data.programs import Program, clause_margins, program_margin
 from paragon_data.relations import Frame, Layout
 from paragon_data.render import boxes_from_segmentation, encode_image
 from paragon_data.scenes import WORKSPACE_BOUNDS, ScenePlan, sample_scene
-from paragon_data.sim import Simulator
+from paragon_data.sim import Simulator, View
 from paragon_data.tasks import (
     available_references,
     choose_target,
@@ -151,49 +151,24 @@ def generate_scene(sim: Simulator, config: GenerateConfig, run_id: str, index: i
     poses = [sim.pose(b) for b in bodies]
     before = sim.render(plan.camera, plan.lighting)
     target = choose_target(rng, plan.objects)
-    kind = sample_task_kind(rng, config, plan.split, available_references(plan.objects, target))
-    infeasible = unstable = 0
-    for _ in range(config.max_program_tries):
-        program = sample_program(rng, kind, plan.objects, target)
-        points = feasible_placements(rng, program, layout, config)
-        if len(points) == 0:
-            infeasible += 1
-            continue
-        placed, failed = place_target(sim, bodies, program, points, layout, config)
-        unstable += failed
-        if placed is not None:
-            break
-    else:
+    program, placed, infeasible, unstable = find_task(rng, sim, bodies, plan, layout, target, config)
+    if program is None:
         return skip_result(run_id, index, "no feasible, stable program", infeasible, unstable)
     after = sim.render(plan.camera, plan.lighting)
     after_pose = sim.pose(bodies[target])
     text = synthesize(plan.objects, program, rng)
     scene_id = scene_id_for(run_id, index)
-    paths = {phase: image_path(run_id, index, phase, config) for phase in ("before", "after")}
-    for phase, frame in (("before", before), ("after", after)):
-        atomic_write_bytes(root / paths[phase], encode_image(frame.rgb, config.image_format))
     task_id = f"{scene_id}-0"
     rows = scene_rows(plan, config, run_id, index, layout, poses, settle_steps, target)
     rows["tasks"] = [task_row(plan, program, layout, placed, after_pose, infeasible, unstable, task_id, scene_id)]
     rows["task_clauses"] = clause_rows(program, placed, layout, task_id)
     rows["images"], rows["boxes"] = [], []
-    for phase, frame in (("before", before), ("after", after)):
-        image_id = f"{task_id}-{phase}"
-        rows["images"].append(
-            dict(
-                image_id=image_id,
-                scene_id=scene_id,
-                task_id=task_id,
-                phase=phase,
-                path=paths[phase],
-                width=plan.camera.width,
-                height=plan.camera.height,
-                renderer=sim.renderer,
-                render_ms=frame.milliseconds,
-            )
-        )
-        for box in boxes_from_segmentation(frame.segmentation, bodies):
-            rows["boxes"].append(dict(image_id=image_id, **box.__dict__))
+    for phase, view in (("before", before), ("after", after)):
+        path = image_path(run_id, index, phase, config)
+        atomic_write_bytes(root / path, encode_image(view.rgb, config.image_format))
+        image, boxes = image_rows(view, phase, path, plan, bodies, task_id, scene_id, sim.renderer)
+        rows["images"].append(image)
+        rows["boxes"].extend(boxes)
     rows["instructions"] = [
         dict(
             instruction_id=f"{task_id}-template",
@@ -205,6 +180,55 @@ def generate_scene(sim: Simulator, config: GenerateConfig, run_id: str, index: i
         )
     ]
     return SceneResult(index=index, rows=rows, generated=True, category=_category_tag(program))
+
+
+def find_task(
+    rng: np.random.Generator,
+    sim: Simulator,
+    bodies: list[int],
+    plan: ScenePlan,
+    layout: Layout,
+    target: int,
+    config: GenerateConfig,
+) -> tuple[Program | None, np.ndarray | None, int, int]:
+    """Try programs of one task kind until one can be placed and stays satisfied once settled.
+
+    Returns the program and the target's settled place (both None when ``max_program_tries``
+    programs all failed) and the counts of infeasible programs and unstable placements.
+    """
+    kind = sample_task_kind(rng, config, plan.split, available_references(plan.objects, target))
+    infeasible = unstable = 0
+    for _ in range(config.max_program_tries):
+        program = sample_program(rng, kind, plan.objects, target)
+        points = feasible_placements(rng, program, layout, config)
+        if len(points) == 0:
+            infeasible += 1
+            continue
+        placed, failed = place_target(sim, bodies, program, points, layout, config)
+        unstable += failed
+        if placed is not None:
+            return program, placed, infeasible, unstable
+    return None, None, infeasible, unstable
+
+
+def image_rows(
+    view: View, phase: str, path: str, plan: ScenePlan, bodies: list[int], task_id: str, scene_id: str, renderer: str
+) -> tuple[dict, list[dict]]:
+    """The ``images`` row of one rendered view and its ``boxes`` rows."""
+    image_id = f"{task_id}-{phase}"
+    image = dict(
+        image_id=image_id,
+        scene_id=scene_id,
+        task_id=task_id,
+        phase=phase,
+        path=path,
+        width=plan.camera.width,
+        height=plan.camera.height,
+        renderer=renderer,
+        render_ms=view.milliseconds,
+    )
+    boxes = [dict(image_id=image_id, **box.__dict__) for box in boxes_from_segmentation(view.segmentation, bodies)]
+    return image, boxes
 
 
 def _all_on_table(sim: Simulator, bodies: list[int]) -> bool:
