@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -79,7 +80,11 @@ class GenerateConfig:
 
 @dataclass(frozen=True)
 class WorkspaceConfig:
-    """Everything in ``paragon.toml``: one section per stage."""
+    """Everything in ``paragon.toml``: one section per stage, each a config dataclass.
+
+    A stage adds its section by adding a field here; loading, validation and the default file
+    follow from the field's type.
+    """
 
     generate: GenerateConfig = field(default_factory=GenerateConfig)
 
@@ -112,12 +117,12 @@ def load_config(path: Path) -> WorkspaceConfig:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: {err}") from err
-    sections = {f.name: f.type for f in dataclasses.fields(WorkspaceConfig)}
+    sections = typing.get_type_hints(WorkspaceConfig)
     unknown = sorted(set(data) - set(sections))
     if unknown:
-        raise ConfigError(f"{path}: unknown section(s) [{'], ['.join(unknown)}]")
+        raise ConfigError(f"{path}: unknown section(s) [{'], ['.join(unknown)}]; known: {', '.join(sections)}")
     return WorkspaceConfig(
-        generate=build_section(GenerateConfig, dict(data.get("generate", {})), f"{path} [generate]"),
+        **{name: build_section(cls, dict(data.get(name, {})), f"{path} [{name}]") for name, cls in sections.items()}
     )
 
 

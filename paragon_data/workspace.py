@@ -97,8 +97,14 @@ def open_workspace(root: Path) -> Workspace:
 
 
 def apply_schema(con: duckdb.DuckDBPyConnection) -> None:
-    """Create missing tables and record the schema and package versions."""
-    con.execute(resources.files("paragon_data").joinpath("schema.sql").read_text(encoding="utf-8"))
+    """Create missing tables and record the schema and package versions.
+
+    Each stage owns one file in ``paragon_data/schema/``, applied in name order; every
+    statement is idempotent, so opening an older workspace adds the tables it lacks.
+    """
+    folder = resources.files("paragon_data").joinpath("schema")
+    for name in sorted(entry.name for entry in folder.iterdir() if entry.name.endswith(".sql")):
+        con.execute(folder.joinpath(name).read_text(encoding="utf-8"))
     con.execute(
         "INSERT OR REPLACE INTO schema_info VALUES ('schema_version', ?), ('paragon_version', ?)",
         [SCHEMA_VERSION, __version__],
