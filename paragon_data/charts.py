@@ -48,6 +48,8 @@ def _nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
     while value <= hi + step * 1e-9:
         ticks.append(round(value, 10))
         value += step
+    if ticks[-1] < hi - step * 1e-9:  # the axis must reach the data's maximum, not stop below it
+        ticks.append(round(ticks[-1] + step, 10))
     return ticks
 
 

@@ -87,6 +87,11 @@ class WorkspaceConfig:
     """
 
     generate: GenerateConfig = field(default_factory=GenerateConfig)
+    hits: HitsConfig = field(default_factory=lambda: HitsConfig())
+    crowd: CrowdConfig = field(default_factory=lambda: CrowdConfig())
+    serve: ServeConfig = field(default_factory=lambda: ServeConfig())
+    qc: QCConfig = field(default_factory=lambda: QCConfig())
+    split: SplitConfig = field(default_factory=lambda: SplitConfig())
 
 
 C = TypeVar("C")
@@ -135,3 +140,210 @@ def with_overrides(config: C, **overrides: Any) -> C:
 def as_dict(config: Any) -> dict[str, Any]:
     """A plain dict of a config dataclass, for JSON and TOML."""
     return dataclasses.asdict(config)
+
+
+@dataclass(frozen=True)
+class HitsConfig:
+    """How ``make-hits`` builds crowd batches (``[hits]`` in ``paragon.toml``). Money is US dollars."""
+
+    pairs_per_hit: int = 5  # K: task pairs shown in one HIT
+    assignments: int = 3  # A: distinct workers per HIT
+    reward_usd: float = 1.40  # paid per assignment (one worker doing one HIT), whole cents
+    gold_fraction: float = 0.1  # share of pairs that are gold units (easy, checkable tasks)
+    image_base_url: str = ""  # where the batch's images/ will be served; "" = paths relative to the batch
+    seconds_per_pair: float = 60.0  # assumed work time per pair, for the pay estimate
+    fair_hourly_usd: float = 16.54  # the Crowdsourcing Wage Pledge's minimum; warn below it
+    seed: int = 0  # task choice and order
+    min_answer_chars: int = 20  # shortest accepted instruction
+    max_answer_chars: int = 300  # longest accepted instruction
+    frame_height: int = 1200  # HTMLQuestion FrameHeight, pixels
+    title: str = "Tell a robot how to tidy a table (one short sentence per pair)"
+    description: str = "Look at two pictures of a table and write the request that would make a robot move one object."
+    keywords: str = "robot, instruction, writing, table, objects, language"
+    assignment_duration_seconds: int = 3600  # time a worker has to finish an accepted HIT
+    auto_approval_delay_seconds: int = 259200  # 3 days
+    lifetime_seconds: int = 604800  # 7 days on the market
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.pairs_per_hit <= 20:
+            raise ConfigError(f"hits.pairs_per_hit={self.pairs_per_hit}: expected 1..20 pairs per HIT")
+        if not 1 <= self.assignments <= 100:
+            raise ConfigError(f"hits.assignments={self.assignments}: expected 1..100 assignments per HIT")
+        cents = self.reward_usd * 100
+        if not (0.01 <= self.reward_usd <= 100.0) or abs(cents - round(cents)) > 1e-6:
+            raise ConfigError(
+                f"hits.reward_usd={self.reward_usd}: expected whole cents from 0.01 to 100.00 dollars per assignment"
+            )
+        if not 0.0 <= self.gold_fraction <= 0.5:
+            raise ConfigError(f"hits.gold_fraction={self.gold_fraction}: expected a fraction in [0, 0.5]")
+        url = self.image_base_url
+        if url and not (url.startswith("https://") or url.startswith("http://")) or any(c.isspace() for c in url):
+            raise ConfigError(f"hits.image_base_url={url!r}: expected an http(s):// URL without spaces, or ''")
+        if not 1.0 <= self.seconds_per_pair <= 3600.0:
+            raise ConfigError(f"hits.seconds_per_pair={self.seconds_per_pair}: expected 1..3600 seconds")
+        if self.fair_hourly_usd < 0:
+            raise ConfigError(f"hits.fair_hourly_usd={self.fair_hourly_usd}: expected >= 0")
+        if not 1 <= self.min_answer_chars <= self.max_answer_chars <= 2000:
+            raise ConfigError(
+                f"hits.min_answer_chars={self.min_answer_chars}, max_answer_chars={self.max_answer_chars}: "
+                "need 1 <= min <= max <= 2000"
+            )
+        if not 100 <= self.frame_height <= 10000:
+            raise ConfigError(f"hits.frame_height={self.frame_height}: expected 100..10000 pixels")
+        if not self.title.strip() or not self.description.strip():
+            raise ConfigError("hits.title and hits.description must not be empty")
+        for name in ("assignment_duration_seconds", "auto_approval_delay_seconds", "lifetime_seconds"):
+            if getattr(self, name) < 30:
+                raise ConfigError(f"hits.{name}={getattr(self, name)}: expected at least 30 seconds")
+
+
+@dataclass(frozen=True)
+class CrowdConfig:
+    """The simulated crowd of ``simulate-workers`` (``[crowd]`` in ``paragon.toml``)."""
+
+    workers: int = 30  # simulated workers in the pool
+    bad_fraction: float = 0.2  # share of them that are bad (empty, spam, copy_example, off_topic, too_fast)
+    seed: int = 0
+    typo_rate: float = 0.02  # mean per-word typo probability of good workers (each persona varies around it)
+    vague_rate: float = 0.05  # mean probability that a good worker's answer is vague
+    mean_seconds_per_pair: float = 45.0  # mean time a good worker spends on one pair
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.workers <= 100000:
+            raise ConfigError(f"crowd.workers={self.workers}: expected 1..100000")
+        for name in ("bad_fraction", "typo_rate", "vague_rate"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ConfigError(f"crowd.{name}={value}: expected a fraction in [0, 1]")
+        if not 1.0 <= self.mean_seconds_per_pair <= 3600.0:
+            raise ConfigError(f"crowd.mean_seconds_per_pair={self.mean_seconds_per_pair}: expected 1..3600 seconds")
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """The self-hosted collection server of ``serve`` (``[serve]`` in ``paragon.toml``); flags override it."""
+
+    host: str = "127.0.0.1"  # address to listen on; keep loopback behind a TLS reverse proxy
+    port: int = 8000
+    annotators: int = 5  # link annotators to have (more are added on a restart, none removed)
+    timeout_minutes: float = 30.0  # a HIT handed out and not submitted in this time is offered again
+    max_hits_per_annotator: int = 0  # 0 = no limit (set it for a Prolific study that pays a fixed amount)
+    recent_answers: int = 50  # answers listed on the admin page
+
+    def __post_init__(self) -> None:
+        if not self.host.strip() or any(c.isspace() for c in self.host):
+            raise ConfigError(f"serve.host={self.host!r}: expected an address such as 127.0.0.1")
+        if not 1 <= self.port <= 65535:
+            raise ConfigError(f"serve.port={self.port}: expected 1..65535")
+        if not 0 <= self.annotators <= 10000:
+            raise ConfigError(f"serve.annotators={self.annotators}: expected 0..10000")
+        if not 0 < self.timeout_minutes <= 7 * 24 * 60:
+            raise ConfigError(f"serve.timeout_minutes={self.timeout_minutes}: expected more than 0, at most a week")
+        if self.max_hits_per_annotator < 0 or self.recent_answers < 0:
+            raise ConfigError("serve.max_hits_per_annotator and serve.recent_answers must be >= 0")
+
+
+QC_RULES: tuple[str, ...] = (
+    "empty",
+    "too_short",
+    "too_long",
+    "not_english",
+    "missing_target",
+    "mentions_unseen",
+    "duplicate",
+    "near_duplicate",
+    "copy_of_example",
+    "too_fast",
+    "failed_gold",
+)
+
+
+@dataclass(frozen=True)
+class QCConfig:
+    """Quality control of collected instructions (``[qc]`` in ``paragon.toml``; docs/ingest.md).
+
+    Each rule in ``reject_rules`` rejects the answer it fails, each in ``review_rules`` sends it to
+    review; a rule in neither list is off. The thresholds below belong to the rules they name.
+    """
+
+    reject_rules: list[str] = field(
+        default_factory=lambda: ["empty", "too_short", "not_english", "duplicate", "copy_of_example", "failed_gold"]
+    )
+    review_rules: list[str] = field(
+        default_factory=lambda: ["too_long", "missing_target", "mentions_unseen", "near_duplicate", "too_fast"]
+    )
+    min_words: int = 4  # too_short: fewer words than this
+    max_words: int = 60  # too_long: more words than this
+    min_ascii_letter_share: float = 0.9  # not_english: share of letters that are a-z
+    min_common_word_share: float = 0.25  # not_english: share of words from the English word list
+    unseen_words: list[str] = field(  # mentions_unseen: words (one each) for what the robot cannot see
+        default_factory=lambda: [
+            "before", "after", "image", "images", "picture", "pictures", "photo", "photos", "pic", "pics",
+            "screenshot", "screen", "frame", "originally",
+        ]  # fmt: skip
+    )
+    duplicate_min_words: int = 3  # duplicate: shorter answers are left to too_short
+    duplicate_same_task_min_words: int = 10  # duplicate by another worker of the same task: only long texts
+    near_duplicate_jaccard: float = 0.8  # near_duplicate: word-set Jaccard with another worker's answer
+    copy_example_jaccard: float = 0.8  # copy_of_example: word-set Jaccard with the HIT's example
+    min_seconds_per_pair: float = 4.0  # too_fast: seconds_k (or WorkTimeInSeconds / pairs) under this
+    assignment_reject_share: float = 0.5  # an assignment is rejected when this share of its answers is
+    worker_min_answers: int = 5  # worker statistics flag a worker only after this many answers
+    worker_max_failure_rate: float = 0.5  # flag: share of answers with a reject-level failure above this
+    worker_min_gold: int = 1  # gold units a worker must have answered before agreement counts
+    worker_min_gold_agreement: float = 0.5  # flag: share of gold units passed below this
+    worker_min_median_seconds: float = 6.0  # flag: median seconds per pair below this
+
+    def __post_init__(self) -> None:
+        for name in ("reject_rules", "review_rules", "unseen_words"):
+            if not all(isinstance(v, str) for v in getattr(self, name)):
+                raise ConfigError(f"qc.{name}: expected a list of strings")
+        unknown = sorted(set(self.reject_rules + self.review_rules) - set(QC_RULES))
+        if unknown:
+            raise ConfigError(f"qc: unknown rule(s) {', '.join(unknown)}; rules: {', '.join(QC_RULES)}")
+        both = sorted(set(self.reject_rules) & set(self.review_rules))
+        if both:
+            raise ConfigError(f"qc: rule(s) {', '.join(both)} in both reject_rules and review_rules")
+        if not 1 <= self.min_words <= self.max_words:
+            raise ConfigError(f"qc.min_words={self.min_words}, max_words={self.max_words}: need 1 <= min <= max")
+        for name in (
+            "min_ascii_letter_share",
+            "min_common_word_share",
+            "near_duplicate_jaccard",
+            "copy_example_jaccard",
+            "assignment_reject_share",
+            "worker_max_failure_rate",
+            "worker_min_gold_agreement",
+        ):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ConfigError(f"qc.{name}={value}: expected a fraction in [0, 1]")
+        for name in ("duplicate_min_words", "duplicate_same_task_min_words", "worker_min_answers", "worker_min_gold"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"qc.{name}={getattr(self, name)}: expected at least 1")
+        if self.min_seconds_per_pair < 0 or self.worker_min_median_seconds < 0:
+            raise ConfigError("qc.min_seconds_per_pair and qc.worker_min_median_seconds must be >= 0")
+
+    @property
+    def active_rules(self) -> dict[str, str]:
+        """Rule name -> action (``reject`` / ``review``) of every rule that is on."""
+        return {**{r: "review" for r in self.review_rules}, **{r: "reject" for r in self.reject_rules}}
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """The human train/val/test split (``[split]`` in ``paragon.toml``): frozen once made."""
+
+    test_size: int = 2000  # approved instructions wanted in test (the paper: 2K)
+    val_fraction: float = 0.1  # share of the remaining scenes' instructions in val
+    max_test_fraction: float = 0.3  # while data is scarce, test takes at most this share of it
+    seed: int = 0
+    include_simulated: bool = False  # count simulated answers (the simulated crowd) as well
+
+    def __post_init__(self) -> None:
+        if self.test_size < 0:
+            raise ConfigError(f"split.test_size={self.test_size}: expected >= 0")
+        for name in ("val_fraction", "max_test_fraction"):
+            value = getattr(self, name)
+            if not 0.0 <= value < 1.0:
+                raise ConfigError(f"split.{name}={value}: expected a fraction in [0, 1)")

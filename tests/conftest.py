@@ -46,3 +46,12 @@ def generated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Workspace, Gene
 def configured(**changes: object) -> GenerateConfig:
     """The small test config with some values changed."""
     return replace(SMALL, **changes)
+
+
+@pytest.fixture(scope="session")
+def hits_source_workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A workspace with 30 small generated scenes for the HIT-batch tests; copy it before changing it."""
+    workspace = init_workspace(tmp_path_factory.mktemp("hits-source") / "ws")
+    config = GenerateConfig(image_width=160, image_height=120, seed=3, test_fraction=0.5, ambiguous_fraction=0.4)
+    run_generation(workspace, config, scenes=30, workers=1)
+    return workspace.root

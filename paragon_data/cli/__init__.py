@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import typer
 
-from paragon_data.cli import generate, init
+from paragon_data.cli import data, generate, init, serve
+from paragon_data.cli import hits as hits_cli
+from paragon_data.cli import model as model_cli
+from paragon_data.cli import report as report_cli
 
 app = typer.Typer(
     name="paragon-data",
@@ -15,6 +18,22 @@ app = typer.Typer(
 )
 app.command("init")(init.init)
 app.command("generate")(generate.generate)
+app.command("make-hits")(hits_cli.make_hits)
+app.command("simulate-workers")(hits_cli.simulate_workers)
+app.command("serve")(serve.serve)
+app.command("export-results")(serve.export_results)
+app.command("ingest")(data.ingest)
+app.command("qc")(data.qc)
+app.command("workers")(data.workers)
+app.command("decisions")(data.decisions)
+app.command("split")(data.split)
+app.command("export")(data.export)
+app.command("train")(model_cli.train)
+app.command("evaluate")(model_cli.evaluate)
+app.command("predict")(model_cli.predict)
+app.command("finetune")(report_cli.finetune)
+app.command("report")(report_cli.report)
+app.command("demo")(report_cli.demo)
 
 
 def main() -> None:

@@ -1,0 +1,537 @@
+"""The ParaGon model: soft parsing, visual grounding and the particle mean-field GNN.
+
+Reads top to bottom: helpers, the dependency MPNN, slot attention and attention weights, the soft
+parser with its sentence-recovery decoder, grounding, soft resampling, the particle GNN, and the
+model that composes them (with the paper's ablations). Batches follow docs/model-interface.md.
+
+Notation: B batch, L tokens, E dependency edges, N slots (triplets / context nodes), O objects,
+V = N + 1 GNN nodes (node 0 is the target), K particles, Dw word dim, Dv visual dim, S structural
+dim, D particle dim.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from paragon.configuration_paragon import ParagonConfig
+from paragon.encoders import CropCNN
+from paragon.parsing import NUM_EDGE_TYPES, POS_TAGS
+
+
+def masked_softmax(logits: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
+    """Softmax over the entries where ``mask`` is True; the others get exactly 0 (so do rows
+    with no True entry). A finite fill value (not -inf) keeps gradients free of NaNs."""
+    logits = logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
+    return torch.softmax(logits, dim=dim) * mask
+
+
+def masked_logits(logits: Tensor, mask: Tensor) -> Tensor:
+    return logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
+
+
+def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.ReLU(), nn.Linear(d_hidden, d_out))
+
+
+@dataclass
+class ParagonOutput:
+    """What :meth:`ParagonModel.forward` returns (docs/model-interface.md)."""
+
+    particles: Tensor  # (B, K, 2) normalised placements in [-1, 1]^2
+    log_weights: Tensor  # (B, K) log-softmax normalised
+    subject_attn: Tensor  # (B, L)
+    object_attn: Tensor  # (B, N, L)
+    relation_attn: Tensor  # (B, N, L)
+    object_belief: Tensor  # (B, N, O)
+    subject_belief: Tensor  # (B, O)
+    subject_logits: Tensor  # (B, O) grounding logits, padded objects at the dtype's minimum
+    recovery_loss: Tensor  # (B,)
+
+
+# --------------------------------------------------------------------------------------------
+# Soft parsing
+# --------------------------------------------------------------------------------------------
+
+
+class DependencyMPNN(nn.Module):
+    r"""Structural token features by message passing over the dependency tree.
+
+    .. math::
+        h_i^0 = E_\text{pos}[\text{pos}_i], \qquad
+        m_{j \to i}^l = \mathrm{MLP}_m^l\big([h_j^l \,\|\, E_\text{edge}^l[\tau_{ji}]]\big), \\
+        h_i^{l+1} = \mathrm{LayerNorm}\Big(h_i^l + \mathrm{MLP}_u^l\big([h_i^l \,\|\,
+        \textstyle\max_{j \in \mathcal{N}(i)} m_{j \to i}^l]\big)\Big)
+
+    with the aggregation (max by default) over incoming edges; a node without incoming edges
+    aggregates zeros. Node features are POS tags only, as in the paper: the parser learns from
+    structure, the words enter through the attention-weighted sums.
+
+    Shapes:
+        pos_ids (B, L), token_mask (B, L), edge_index (2, E) over flattened slots b * L + l,
+        edge_type (E,) -> (B, L, S), zero at padding.
+    """
+
+    def __init__(self, config: ParagonConfig):
+        super().__init__()
+        dim = config.struct_dim
+        self.aggr = {"max": "amax", "sum": "sum", "mean": "mean"}[config.mpnn_aggr]
+        self.pos_emb = nn.Embedding(len(POS_TAGS), dim, padding_idx=0)
+        self.edge_emb = nn.ModuleList(nn.Embedding(NUM_EDGE_TYPES, dim) for _ in range(config.mpnn_layers))
+        self.message = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
+        self.update = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
+        self.norm = nn.ModuleList(nn.LayerNorm(dim) for _ in range(config.mpnn_layers))
+
+    def forward(self, pos_ids: Tensor, token_mask: Tensor, edge_index: Tensor, edge_type: Tensor) -> Tensor:
+        B, L = pos_ids.shape
+        h = self.pos_emb(pos_ids).reshape(B * L, -1)  # (B*L, S)
+        src, dst = edge_index
+        for edge_emb, message, update, norm in zip(self.edge_emb, self.message, self.update, self.norm):
+            msg = message(torch.cat([h[src], edge_emb(edge_type)], dim=-1))  # (E, S)
+            agg = h.new_zeros(h.shape).scatter_reduce(
+                0, dst[:, None].expand_as(msg), msg, reduce=self.aggr, include_self=False
+            )  # (B*L, S)
+            h = norm(h + update(torch.cat([h, agg], dim=-1)))
+        return h.reshape(B, L, -1) * token_mask[..., None]
+
+
+class SlotAttention(nn.Module):
+    r"""Slot attention (Locatello et al., 2020) over token features: N object-phrase slots.
+
+    Each iteration: :math:`A = \mathrm{softmax}_n(q(s_n) \cdot k(x_l) / \sqrt{S})` (slots compete
+    for tokens), :math:`a_{n,l} = A_{n,l} / \sum_{l'} A_{n,l'}` (padding gets 0),
+    :math:`s_n \leftarrow \mathrm{GRU}(\sum_l a_{n,l} v(x_l), s_n)`, then a residual MLP.
+
+    Slots start from N learned vectors (plus learned-scale Gaussian noise in training) rather
+    than one shared Gaussian: evaluation is deterministic and slots are distinct from the start.
+
+    Shapes:
+        x (B, L, S), token_mask (B, L) -> slots (B, N, S), attention (B, N, L) summing to 1 over L.
+    """
+
+    def __init__(self, config: ParagonConfig):
+        super().__init__()
+        dim = config.struct_dim
+        self.iters, self.scale = config.slot_iters, dim**-0.5
+        self.slots_mu = nn.Parameter(torch.empty(config.num_slots, dim))
+        self.slots_log_sigma = nn.Parameter(torch.empty(1, dim))
+        self.norm_x, self.norm_s, self.norm_mlp = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.q, self.k, self.v = (nn.Linear(dim, dim, bias=False) for _ in range(3))
+        self.gru = nn.GRUCell(dim, dim)
+        self.mlp = mlp(dim, 2 * dim, dim)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.xavier_uniform_(self.slots_mu)
+        nn.init.constant_(self.slots_log_sigma, math.log(0.1))
+
+    def forward(self, x: Tensor, token_mask: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        B, N, S = x.shape[0], self.slots_mu.shape[0], x.shape[-1]
+        slots = self.slots_mu.expand(B, N, S)  # (B, N, S)
+        if self.training:
+            noise = torch.randn(B, N, S, generator=generator, device=x.device, dtype=x.dtype)
+            slots = slots + self.slots_log_sigma.exp() * noise
+        x = self.norm_x(x)
+        k, v = self.k(x), self.v(x)  # (B, L, S)
+        for _ in range(self.iters):
+            logits = torch.einsum("bns,bls->bnl", self.q(self.norm_s(slots)), k) * self.scale
+            attn = torch.softmax(logits, dim=1) * token_mask[:, None, :]  # (B, N, L) over slots
+            attn = attn / (attn.sum(dim=-1, keepdim=True) + 1e-8)  # weighted mean over tokens
+            updates = attn @ v  # (B, N, S)
+            slots = self.gru(updates.reshape(B * N, S), slots.reshape(B * N, S)).reshape(B, N, S)
+            slots = slots + self.mlp(self.norm_mlp(slots))
+        return slots, attn
+
+
+class AttentionWeights(nn.Module):
+    r"""Multi-head attention weights from queries (slots) to keys (token features), averaged
+    over heads: :math:`a_{n,l} = \frac{1}{H}\sum_h \mathrm{softmax}_l(q_h(s_n) \cdot k_h(x_l) /
+    \sqrt{S/H})`. Only the weights are used (the phrase embedding is their sum of *word*
+    embeddings), so there is no value projection.
+
+    Shapes:
+        queries (B, N, S), keys (B, L, S), token_mask (B, L) -> (B, N, L), summing to 1 over L.
+    """
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q, self.k = nn.Linear(dim, dim), nn.Linear(dim, dim)
+
+    def forward(self, queries: Tensor, keys: Tensor, token_mask: Tensor) -> Tensor:
+        B, N, S = queries.shape
+        L, H = keys.shape[1], self.heads
+        q = self.q(queries).reshape(B, N, H, S // H)
+        k = self.k(keys).reshape(B, L, H, S // H)
+        logits = torch.einsum("bnhd,blhd->bhnl", q, k) * (S // H) ** -0.5  # (B, H, N, L)
+        return masked_softmax(logits, token_mask[:, None, None, :]).mean(dim=1)  # (B, N, L)
+
+
+@dataclass
+class Triplets:
+    """Soft triplets <subject, relation_n, object_n>, n = 1..N, and the attentions behind them."""
+
+    subject_attn: Tensor  # (B, L)
+    object_attn: Tensor  # (B, N, L)
+    relation_attn: Tensor  # (B, N, L)
+    subject_emb: Tensor  # (B, Dw)
+    object_emb: Tensor  # (B, N, Dw)
+    relation_emb: Tensor  # (B, N, Dw)
+    recovery_loss: Tensor  # (B,)
+
+
+class SentenceRecovery(nn.Module):
+    r"""Recover the word embeddings from the triplets (the paper's auxiliary task).
+
+    .. math::
+        \tilde\varphi_l = a_{\text{subj},l}\varphi_\text{subj}
+            + \sum_n \big(a^n_{\text{obj},l}\varphi^n_\text{obj} + a^n_{\text{rel},l}\varphi^n_\text{rel}\big),
+        \qquad \tilde\omega = W\,\mathrm{GRU}(\tilde\varphi), \qquad
+        \mathcal{J}_s = \frac{1}{|l|}\sum_l \frac{1}{D_w}\|\omega_l - \tilde\omega_l\|^2
+
+    The GRU is unidirectional, so trailing padding never reaches a real token's output. The
+    squared error is averaged over dimensions (not summed as in the paper) so that the weight 10
+    keeps it on the scale of the placement NLL whatever the encoder's width.
+
+    Shapes:
+        per-token inputs (B, L, Dw), token_mask (B, L) -> (B,).
+    """
+
+    def __init__(self, config: ParagonConfig):
+        super().__init__()
+        self.gru = nn.GRU(config.word_dim, config.recovery_hidden, batch_first=True)
+        self.out = nn.Linear(config.recovery_hidden, config.word_dim)
+
+    def forward(self, token_inputs: Tensor, word_emb: Tensor, token_mask: Tensor) -> Tensor:
+        recovered = self.out(self.gru(token_inputs)[0])  # (B, L, Dw)
+        error = (recovered - word_emb).pow(2).mean(dim=-1) * token_mask  # (B, L)
+        return error.sum(dim=-1) / token_mask.sum(dim=-1).clamp(min=1)
+
+
+class SoftParser(nn.Module):
+    r"""Differentiable parsing of an instruction into N soft triplets (paper, "Soft Parsing").
+
+    Structural features :math:`x = \mathrm{MPNN}(\text{tree})`; subject attention
+    :math:`a_\text{subj} = \mathrm{softmax}_l(w^\top x_l + b)`; slot attention gives N slots and
+    the object-phrase attentions :math:`a^n_\text{obj}` (or, with ``object_attention="mha"``, a
+    multi-head attention from the slots does); a multi-head attention from the slots (query) to
+    the structural features (key) gives the relation-phrase attentions :math:`a^n_\text{rel}`.
+    Phrase embeddings are attention-weighted sums of word embeddings,
+    :math:`\varphi_\gamma = \sum_l a_{\gamma,l}\,\omega_l`.
+
+    Shapes:
+        word_emb (B, L, Dw), token_mask (B, L), pos_ids (B, L), edge_index (2, E), edge_type (E,)
+        -> :class:`Triplets`.
+    """
+
+    def __init__(self, config: ParagonConfig):
+        super().__init__()
+        self.mpnn = DependencyMPNN(config)
+        self.subject = nn.Linear(config.struct_dim, 1)
+        self.slots = SlotAttention(config)
+        self.object_mha = (
+            AttentionWeights(config.struct_dim, config.attn_heads) if config.object_attention == "mha" else None
+        )
+        self.relation_mha = AttentionWeights(config.struct_dim, config.attn_heads)
+        self.recovery = SentenceRecovery(config)
+
+    def forward(
+        self,
+        word_emb: Tensor,
+        token_mask: Tensor,
+        pos_ids: Tensor,
+        edge_index: Tensor,
+        edge_type: Tensor,
+        generator: torch.Generator | None = None,
+    ) -> Triplets:
+        x = self.mpnn(pos_ids, token_mask, edge_index, edge_type)  # (B, L, S)
+        a_subj = masked_softmax(self.subject(x).squeeze(-1), token_mask)  # (B, L)
+        slots, a_obj = self.slots(x, token_mask, generator)  # (B, N, S), (B, N, L)
+        if self.object_mha is not None:
+            a_obj = self.object_mha(slots, x, token_mask)
+        a_rel = self.relation_mha(slots, x, token_mask)  # (B, N, L)
+        subj = torch.einsum("bl,bld->bd", a_subj, word_emb)  # (B, Dw)
+        obj, rel = a_obj @ word_emb, a_rel @ word_emb  # (B, N, Dw)
+        per_token = (
+            a_subj[..., None] * subj[:, None, :] + a_obj.transpose(1, 2) @ obj + a_rel.transpose(1, 2) @ rel
+        )  # (B, L, Dw)
+        recovery = self.recovery(per_token, word_emb, token_mask)
+        return Triplets(a_subj, a_obj, a_rel, subj, obj, rel, recovery)
+
+
+def sentence_triplets(word_emb: Tensor, token_mask: Tensor, num_slots: int) -> Triplets:
+    """The no-soft-parsing ablation: one sentence embedding (the masked mean of the word
+    embeddings) stands for the subject, every object phrase and every relation; no recovery."""
+    a = token_mask.float() / token_mask.sum(dim=-1, keepdim=True).clamp(min=1)  # (B, L)
+    sentence = torch.einsum("bl,bld->bd", a, word_emb)  # (B, Dw)
+    B, L = a.shape
+    a_n = a[:, None, :].expand(B, num_slots, L)
+    s_n = sentence[:, None, :].expand(B, num_slots, -1)
+    return Triplets(a, a_n, a_n, sentence, s_n, s_n, word_emb.new_zeros(B))
+
+
+# --------------------------------------------------------------------------------------------
+# Visual grounding
+# --------------------------------------------------------------------------------------------
+
+
+class Grounding(nn.Module):
+    r"""Beliefs over objects for each phrase (paper, "Object Reference Grounding").
+
+    .. math::
+        b^i_m = \mathrm{softmax}_m\big(e^{\lambda}\cos(\Phi\,\mathrm{LN}(z_m),\;
+        \Psi\,\mathrm{LN}(\varphi_i))\big)
+
+    over real objects m only, with the learnable log-scale :math:`\lambda` initialised at
+    log(1/0.07) and clamped at ``logit_scale_max`` (CLIP's convention).
+
+    Shapes:
+        phrases (B, P, Dw), obj_feat (B, O, Dv), obj_mask (B, O) -> logits (B, P, O), beliefs (B, P, O).
+    """
+
+    def __init__(self, config: ParagonConfig):
+        super().__init__()
+        self.text = nn.Sequential(nn.LayerNorm(config.word_dim), nn.Linear(config.word_dim, config.ground_dim))
+        self.visual = nn.Sequential(nn.LayerNorm(config.visual_dim), nn.Linear(config.visual_dim, config.ground_dim))
+        self.logit_scale = nn.Parameter(torch.empty(()))
+        self.scale_init, self.scale_max = config.logit_scale_init, config.logit_scale_max
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.constant_(self.logit_scale, self.scale_init)
+
+    def forward(self, phrases: Tensor, obj_feat: Tensor, obj_mask: Tensor) -> tuple[Tensor, Tensor]:
+        t = F.normalize(self.text(phrases), dim=-1)  # (B, P, G)
+        v = F.normalize(self.visual(obj_feat), dim=-1)  # (B, O, G)
+        logits = self.logit_scale.clamp(max=self.scale_max).exp() * (t @ v.transpose(1, 2))  # (B, P, O)
+        mask = obj_mask[:, None, :]
+        return masked_logits(logits, mask), masked_softmax(logits, mask)
+
+
+# --------------------------------------------------------------------------------------------
+# Particle mean-field GNN
+# --------------------------------------------------------------------------------------------
+
+
+def soft_resample(log_w: Tensor, alpha: float, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    r"""Soft resampling (Ma et al., 2020) of each row of K particles.
+
+    Ancestors are drawn from :math:`q_k = \alpha w_k + (1 - \alpha)/K`; the new weights are the
+    importance weights :math:`w'_k = w_{a_k} / q_{a_k}`, normalised. For :math:`\alpha < 1` they
+    depend on :math:`w` differentiably; :math:`\alpha = 1` is ordinary resampling (uniform new
+    weights, no gradient through them).
+
+    Shapes:
+        log_w (R, K) log-normalised -> ancestors (R, K) long, new log-weights (R, K).
+    """
+    K = log_w.shape[-1]
+    log_alpha = math.log(alpha) if alpha > 0 else -math.inf
+    log_rest = math.log((1 - alpha) / K) if alpha < 1 else -math.inf
+    log_q = torch.logaddexp(log_w + log_alpha, torch.full_like(log_w, log_rest))  # (R, K)
+    ancestors = torch.multinomial(log_q.detach().exp(), K, replacement=True, generator=generator)
+    new_log_w = log_w.gather(-1, ancestors) - log_q.gather(-1, ancestors)
+    return ancestors, torch.log_softmax(new_log_w, dim=-1)
+
+
+class ParticleGNN(nn.Module):
+    r"""Particle mean-field GNN over the target node (0) and the N context nodes (paper,
+    "Relational Reasoning in Mean-field GNN").
+
+    Graph: edges join the target and each context node n both ways, with features from the
+    relation embedding :math:`r_n` through :math:`f_e` (context -> target) or a separate
+    :math:`f_{e'}` (target -> context). Each node carries K particles :math:`h_{i,k}`,
+    :math:`h^0 \sim \mathcal{N}(0, 0.2^2 I)`; particle k of every node forms one joint hypothesis
+    with log-weight :math:`\ell_k`, and messages pass between the particles of the same k.
+
+    Observations: the paper's deepset message :math:`f_\phi(\sum_m b^n_m f_\text{pos}(y_m))` is
+    the expectation of :math:`f_\phi(f_\text{pos}(y_m))` under the belief :math:`b^n`; here each
+    context particle carries one sample of it: object :math:`m_{n,k} \sim q_n = \alpha b^n +
+    (1 - \alpha)\,\mathcal{U}(\text{objects})`, observation :math:`o_{n,k} =
+    f_\phi(f_\text{pos}(y_{m_{n,k}}))`, importance weight :math:`b^n_{m}/q_{n,m}` in
+    :math:`\ell^0` (so beliefs get gradients for :math:`\alpha < 1`, as in soft resampling).
+    Referentially ambiguous phrases (two matching objects) thus give particles on both objects:
+    a per-node average cannot represent two modes. :math:`y_m` = (centre on the table, pixel
+    box). The target has no observation factor in the paper's CRF; a learned vector stands in.
+    With K = 1 (no particles) the observation is the paper's expectation and :math:`h^0 = 0`:
+    the deterministic mean-field GNN.
+
+    Each of the T iterations of the one shared layer:
+
+    .. math::
+        m_{ji,k} &= \mathrm{ReLU}(W_\psi h_{j,k} + e_{ji}) && \text{messages} \\
+        h_{i,k} &\leftarrow h_{i,k}
+            + f_u\big(\mathrm{LN}(h_{i,k}),\; W_a(\textstyle\sum_{j\in N(i)} m_{ji,k} + o_{i,k})\big)
+            && \text{sum aggregation, node update} \\
+        \ell_k &\leftarrow \log\mathrm{softmax}_k\big(\ell_k + \textstyle\sum_i g(h_{i,k}, o_{i,k})\big)
+            && \text{observation-based reweighting} \\
+        (h, \ell) &\leftarrow \mathrm{SoftResample}_\alpha(h, \ell) && \text{joint: same ancestors for every node}
+
+    and finally :math:`x_k = \tanh(W h'_{0,k})`, :math:`w^*_k = \exp \ell'_k`.
+
+    Shapes:
+        relation_emb (B, N, Dw), object_belief (B, N, O), obj_pos (B, O, 2), obj_box (B, O, 4),
+        obj_mask (B, O) -> particles (B, K, 2), log_weights (B, K).
+    """
+
+    def __init__(self, config: ParagonConfig):
+        super().__init__()
+        D = config.particle_dim
+        self.K, self.iters, self.init_std = config.effective_particles, config.gnn_iters, config.particle_init_std
+        self.resampling = config.resampling and self.K > 1
+        self.pos = mlp(6, D, D)
+        self.obs = mlp(D, D, D)
+        self.target_obs = nn.Parameter(torch.empty(D))
+        self.edge_fwd = nn.Sequential(nn.LayerNorm(config.word_dim), mlp(config.word_dim, D, D))
+        self.edge_rev = nn.Sequential(nn.LayerNorm(config.word_dim), mlp(config.word_dim, D, D))
+        # Each network's first layer is split into a per-particle part and a part computed once
+        # outside the loop (edges and observations do not change over iterations). The message
+        # network's output layer is folded into the update's input layer: two consecutive linear
+        # maps are one, and the sum over neighbours commutes with it.
+        self.msg_h = nn.Linear(D, D)
+        self.upd_norm, self.upd_h, self.upd_in = nn.LayerNorm(D), nn.Linear(D, D), nn.Linear(D, D, bias=False)
+        self.upd_out = nn.Linear(D, D)
+        self.score_h, self.score_o, self.score_out = nn.Linear(D, D), nn.Linear(D, D, bias=False), nn.Linear(D, 1)
+        self.decoder = nn.Linear(D, 2)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.normal_(self.target_obs, std=0.02)
+
+    def observations(
+        self,
+        object_belief: Tensor,
+        obj_pos: Tensor,
+        obj_box: Tensor,
+        obj_mask: Tensor,
+        alpha: float,
+        generator: torch.Generator | None,
+    ) -> tuple[Tensor, Tensor]:
+        """Per-particle observations (B, V, K, D) and the importance log-weights (B, K)."""
+        B, N, n_obj = object_belief.shape
+        K = self.K
+        enc = self.pos(torch.cat([obj_pos, obj_box], dim=-1)) * obj_mask[..., None]  # (B, O, D)
+        if K == 1:
+            context = self.obs(object_belief @ enc)[:, :, None]  # (B, N, 1, D): the expectation
+            log_iw = object_belief.new_zeros(B, 1)
+        else:
+            uniform = obj_mask[:, None, :] / obj_mask.sum(dim=-1).clamp(min=1)[:, None, None]  # (B, 1, O)
+            q = alpha * object_belief + (1 - alpha) * uniform  # (B, N, O)
+            picks = torch.multinomial(q.detach().reshape(B * N, n_obj), K, replacement=True, generator=generator)
+            picks = picks.reshape(B, N * K)  # (B, N*K) object index of each context particle
+            tiny = torch.finfo(q.dtype).tiny
+            log_ratio = (object_belief.clamp(min=tiny).log() - q.clamp(min=tiny).log()).reshape(B, N * n_obj)
+            offsets = (torch.arange(N, device=picks.device) * n_obj).repeat_interleave(K)  # (N*K,)
+            log_iw = log_ratio.gather(1, picks + offsets).reshape(B, N, K).sum(dim=1)  # (B, K)
+            context = self.obs(enc.gather(1, picks[..., None].expand(-1, -1, enc.shape[-1])))
+            context = context.reshape(B, N, K, -1)  # (B, N, K, D)
+        target = self.target_obs.expand(B, 1, K, -1)  # (B, 1, K, D)
+        return torch.cat([target, context.expand(B, N, K, -1)], dim=1), torch.log_softmax(log_iw, dim=-1)
+
+    def forward(
+        self,
+        relation_emb: Tensor,
+        object_belief: Tensor,
+        obj_pos: Tensor,
+        obj_box: Tensor,
+        obj_mask: Tensor,
+        alpha: float,
+        generator: torch.Generator | None = None,
+        h0: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        B, N = relation_emb.shape[:2]
+        V, K, D = N + 1, self.K, self.msg_h.in_features
+        obs, log_w = self.observations(object_belief, obj_pos, obj_box, obj_mask, alpha, generator)  # (B, V, K, D)
+        upd_obs, score_obs = self.upd_in(obs), self.score_o(obs)  # (B, V, K, D)
+        e_fwd, e_rev = self.edge_fwd(relation_emb)[:, :, None], self.edge_rev(relation_emb)[:, :, None]  # (B, N, 1, D)
+        if h0 is not None:
+            h = h0
+        elif K == 1:
+            h = relation_emb.new_zeros(B, V, K, D)
+        else:
+            h = self.init_std * torch.randn(B, V, K, D, generator=generator, device=obs.device, dtype=obs.dtype)
+        for _ in range(self.iters):
+            hm = self.msg_h(h)  # (B, V, K, D)
+            to_target = F.relu(hm[:, 1:] + e_fwd).sum(dim=1, keepdim=True)  # (B, 1, K, D) context -> target
+            to_context = F.relu(hm[:, :1] + e_rev)  # (B, N, K, D) target -> each context node
+            agg = torch.cat([to_target, to_context], dim=1)  # (B, V, K, D)
+            h = h + self.upd_out(F.relu(self.upd_h(self.upd_norm(h)) + self.upd_in(agg) + upd_obs))
+            score = self.score_out(F.relu(self.score_h(h) + score_obs)).squeeze(-1)  # (B, V, K)
+            log_w = torch.log_softmax(log_w + score.sum(dim=1), dim=-1)  # (B, K)
+            if self.resampling:
+                ancestors, log_w = soft_resample(log_w, alpha, generator)  # (B, K)
+                h, upd_obs, score_obs = (gather_particles(x, ancestors) for x in (h, upd_obs, score_obs))
+        particles = torch.tanh(self.decoder(h[:, 0]))  # (B, K, 2)
+        return particles, log_w
+
+
+def gather_particles(x: Tensor, ancestors: Tensor) -> Tensor:
+    """Particles ``x`` (B, V, K, D) reindexed by ``ancestors`` (B, K), the same for every node."""
+    B, V, K, D = x.shape
+    return x.gather(2, ancestors[:, None, :, None].expand(B, V, K, D))
+
+
+# --------------------------------------------------------------------------------------------
+# The model
+# --------------------------------------------------------------------------------------------
+
+
+class ParagonModel(nn.Module):
+    """ParaGon: soft parsing -> grounding -> particle GNN, trained end to end.
+
+    Ablations (config): ``soft_parsing=False`` replaces the parser by one sentence embedding
+    (:func:`sentence_triplets`); ``particles=False`` runs the GNN with K = 1 (zero-initialised,
+    expected observation, no resampling: deterministic); ``resampling=False`` keeps K particles but never resamples.
+
+    ``forward(batch, alpha)`` takes the batch of docs/model-interface.md; ``alpha`` defaults to
+    ``config.alpha_train`` in training mode and ``config.alpha_eval`` in eval mode. Pass a
+    ``torch.Generator`` to make the random draws (particle init, observed objects, resampling,
+    slot noise)
+    reproducible without touching the global seed.
+    """
+
+    def __init__(self, config: ParagonConfig):
+        super().__init__()
+        self.config = config
+        self.crop_cnn = CropCNN(config) if config.vision_encoder == "crop_cnn" else None
+        self.parser = SoftParser(config) if config.soft_parsing else None
+        self.grounding = Grounding(config)
+        self.gnn = ParticleGNN(config)
+
+    def object_features(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, O, Dv): cached frozen features, or the crop CNN on the real objects' crops only."""
+        if self.crop_cnn is None:
+            return batch["obj_feat"]
+        crops, mask = batch["obj_crops"], batch["obj_mask"]
+        feats = crops.new_zeros(*mask.shape, self.config.visual_dim)
+        feats[mask] = self.crop_cnn(crops[mask])
+        return feats
+
+    def forward(
+        self, batch: dict[str, Tensor], alpha: float | None = None, generator: torch.Generator | None = None
+    ) -> ParagonOutput:
+        alpha = self.config.alpha(self.training) if alpha is None else alpha
+        words, token_mask, obj_mask = batch["word_emb"], batch["token_mask"], batch["obj_mask"]
+        if self.parser is not None:
+            t = self.parser(words, token_mask, batch["pos_ids"], batch["edge_index"], batch["edge_type"], generator)
+        else:
+            t = sentence_triplets(words, token_mask, self.config.num_slots)
+        phrases = torch.cat([t.subject_emb[:, None], t.object_emb], dim=1)  # (B, 1 + N, Dw)
+        logits, belief = self.grounding(phrases, self.object_features(batch), obj_mask)  # (B, 1 + N, O)
+        particles, log_weights = self.gnn(
+            t.relation_emb, belief[:, 1:], batch["obj_pos"], batch["obj_box"], obj_mask, alpha, generator
+        )
+        return ParagonOutput(
+            particles=particles,
+            log_weights=log_weights,
+            subject_attn=t.subject_attn,
+            object_attn=t.object_attn,
+            relation_attn=t.relation_attn,
+            object_belief=belief[:, 1:],
+            subject_belief=belief[:, 0],
+            subject_logits=logits[:, 0],
+            recovery_loss=t.recovery_loss,
+        )

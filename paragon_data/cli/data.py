@@ -1,0 +1,223 @@
+"""``ingest``, ``qc``, ``workers``, ``decisions``, ``split``, ``export``: collected data into a dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from paragon_data.cli.common import EXIT_USAGE, WorkspaceOption, console, err_console, load_workspace, user_errors
+from paragon_data.config import with_overrides
+
+
+def ingest(
+    files: Annotated[list[Path], typer.Argument(help="Batch-results CSVs, QuestionFormAnswers XML or API JSON dumps.")],
+    workspace: WorkspaceOption = Path("."),
+) -> None:
+    """Bring collected results into the workspace: lossless, idempotent, one transaction per file."""
+    from paragon_data.ingest.load import ingest_file
+    from paragon_data.ingest.parse import IngestError
+
+    ws = load_workspace(workspace)
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        err_console.print(f"[bold red]error:[/] no such file: {escape(', '.join(missing))}", highlight=False)
+        raise typer.Exit(code=EXIT_USAGE)
+    with ws.connect() as con:
+        for path in files:
+            try:
+                s = ingest_file(con, path, root=ws.root)
+            except IngestError as error:
+                err_console.print(f"[bold red]error:[/] {escape(str(error))}", highlight=False, soft_wrap=True)
+                err_console.print("nothing from this file was stored; earlier files stay ingested", highlight=False)
+                raise typer.Exit(code=EXIT_USAGE) from error
+            console.print(
+                f"{escape(s.file)}: {s.rows} rows; assignments {s.assignments_new} new, {s.assignments_updated} "
+                f"updated, {s.assignments_unchanged} unchanged"
+                + (f", {s.assignments_stale} stale (older status kept in history)" if s.assignments_stale else "")
+                + f"; {s.answers_new} new answers ({s.answers} in all); {s.quarantined} quarantined; "
+                f"{s.raw_rows_new} new raw rows; {s.seconds:.2f} s",
+                highlight=False,
+            )
+            for note in s.notes:
+                console.print(f"  note: {escape(note)}", highlight=False)
+            if s.unparsed_values:
+                console.print(f"  note: {s.unparsed_values} time/reward/rate values did not parse (kept raw)")
+            if s.quarantined:
+                console.print("  see: SELECT reason, count(*) FROM ingest_quarantine GROUP BY 1", highlight=False)
+
+
+def qc(
+    workspace: WorkspaceOption = Path("."),
+    with_model: Annotated[
+        Optional[str],
+        typer.Option(
+            "--with-model", help="Checkpoint (file, run folder or run id): also check each instruction with it."
+        ),
+    ] = None,
+    device: Annotated[str, typer.Option(help="Device of the --with-model check: cpu, cuda or cuda:N.")] = "cpu",
+) -> None:
+    """Run the quality rules of [qc], the worker statistics and the decisions (replacing the last run's)."""
+    from paragon_data.qc import model_execution_check, run_qc
+
+    ws = load_workspace(workspace)
+
+    def check(w, ckpt, answers):
+        return model_execution_check(w, ckpt, answers, device=device)
+
+    with user_errors():
+        result = run_qc(ws, ws.config.qc, model_checkpoint=with_model, model_check=check if with_model else None)
+    console.print(
+        f"qc run {result.run_id}: {result.n_assignments} assignments: {result.n_approve} approve, "
+        f"{result.n_reject} reject, {result.n_review} review; {result.n_answers} answers; "
+        f"{result.n_workers_flagged} workers flagged; {result.seconds:.2f} s",
+        highlight=False,
+    )
+    if result.flags:
+        console.print("  failures per rule: " + ", ".join(f"{k} {v}" for k, v in sorted(result.flags.items())))
+
+
+def workers(
+    workspace: WorkspaceOption = Path("."),
+    flagged: Annotated[bool, typer.Option("--flagged", help="Only flagged workers.")] = False,
+    limit: Annotated[int, typer.Option(min=1, help="Rows to show.")] = 50,
+) -> None:
+    """Show the worker statistics of the last qc run, worst first."""
+    ws = load_workspace(workspace)
+    with ws.connect(read_only=True) as con:
+        rows = con.execute(
+            f"""SELECT worker_id, source, n_assignments, n_answers, failure_rate, median_seconds, n_gold,
+                       gold_agreement, flagged, flag_reasons
+                FROM qc_workers {"WHERE flagged" if flagged else ""}
+                ORDER BY flagged DESC, failure_rate DESC, worker_id LIMIT {int(limit)}"""
+        ).fetchall()
+        total = con.execute("SELECT count(*), count(*) FILTER (WHERE flagged) FROM qc_workers").fetchone()
+    if not total[0]:
+        console.print("no worker statistics yet: run paragon-data qc first")
+        return
+    table = Table(title=f"workers: {total[0]}, flagged {total[1]}")
+    for name, justify in (
+        ("worker", "left"),
+        ("source", "left"),
+        ("assignments", "right"),
+        ("answers", "right"),
+        ("failure rate", "right"),
+        ("median s/pair", "right"),
+        ("gold", "right"),
+        ("gold agreement", "right"),
+        ("flagged", "left"),
+    ):
+        table.add_column(name, justify=justify)  # type: ignore[arg-type]
+    for wid, source, n_asg, n_ans, fail, median, n_gold, agreement, is_flagged, why in rows:
+        table.add_row(
+            escape(str(wid)),
+            source,
+            str(n_asg),
+            str(n_ans),
+            f"{100 * fail:.0f}%",
+            "-" if median is None else f"{median:.1f}",
+            str(n_gold),
+            "-" if agreement is None else f"{100 * agreement:.0f}%",
+            escape(why) if is_flagged else "",
+        )
+    console.print(table)
+
+
+def decisions(
+    workspace: WorkspaceOption = Path("."),
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="MTurk upload CSV to write.")] = None,
+    plain: Annotated[
+        Optional[Path], typer.Option("--plain", help="Plain CSV to write (default: OUT with .plain.csv).")
+    ] = None,
+    include_decided: Annotated[
+        bool, typer.Option("--all", help="Also assignments MTurk already shows as Approved or Rejected.")
+    ] = False,
+    set_: Annotated[
+        Optional[list[str]],
+        typer.Option("--set", help="A person's decision, ASSIGNMENT_ID=approve or =reject[:reason] (repeatable)."),
+    ] = None,
+) -> None:
+    """Write the decisions for upload (MTurk: "x" in Approve, the reason in Reject) and as plain CSV."""
+    from paragon_data.qc import set_override, write_decisions
+
+    ws = load_workspace(workspace)
+    with user_errors():
+        for item in set_ or []:
+            assignment, _, rest = item.partition("=")
+            decision, _, reason = rest.partition(":")
+            if not assignment or not decision:
+                raise ValueError(f"--set {item!r}: expected ASSIGNMENT_ID=approve or ASSIGNMENT_ID=reject:reason")
+            set_override(ws, assignment.strip(), decision.strip(), reason.strip())
+            console.print(f"{escape(assignment)}: {decision} (applies from the next qc run)", highlight=False)
+        if out is None:
+            if set_:
+                return
+            raise ValueError("give --out FILE (the MTurk upload CSV; a plain CSV is written beside it)")
+        written = write_decisions(ws, out, plain, include_decided=include_decided)
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(written["decisions"].items())) or "none"
+    console.print(
+        f"{written['assignments']} assignments ({counts}): MTurk upload {escape(str(written['mturk']))}, "
+        f"plain {escape(str(written['plain']))}",
+        highlight=False,
+    )
+
+
+def split(
+    workspace: WorkspaceOption = Path("."),
+    test_size: Annotated[Optional[int], typer.Option("--test-size", help="Approved instructions in test.")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Seed of the scene draw (default: [split] seed).")] = None,
+    val_fraction: Annotated[
+        Optional[float], typer.Option("--val-fraction", help="Share of train going to val.")
+    ] = None,
+    include_simulated: Annotated[
+        Optional[bool],
+        typer.Option("--include-simulated/--human-only", help="Count simulated answers too (dry runs)."),
+    ] = None,
+) -> None:
+    """Make (or extend) the human train/val/test split by scene; frozen once made."""
+    from paragon_data.splits import make_split
+
+    ws = load_workspace(workspace)
+    with user_errors():
+        config = with_overrides(
+            ws.config.split,
+            test_size=test_size,
+            seed=seed,
+            val_fraction=val_fraction,
+            include_simulated=include_simulated,
+        )
+        summary = make_split(ws, config)
+    for note in summary.notes:
+        console.print(f"note: {escape(note)}", highlight=False)
+    if summary.round is not None:
+        added = ", ".join(f"{k} {v}" for k, v in summary.new_scenes.items())
+        console.print(f"round {summary.round}: scenes added: {added}")
+    for name in ("train", "val", "test"):
+        console.print(
+            f"  {name}: {summary.scenes.get(name, 0)} scenes, {summary.instructions.get(name, 0)} approved instructions"
+        )
+
+
+def export(
+    workspace: WorkspaceOption = Path("."),
+    fmt: Annotated[str, typer.Option("--format", "-f", help="parquet or jsonl.")] = "parquet",
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="File to write (default: WS/exports/).")] = None,
+    anonymize: Annotated[bool, typer.Option("--anonymize", help="Replace worker ids with salted hashes.")] = False,
+    salt: Annotated[
+        Optional[str], typer.Option(help="Salt of --anonymize (default: the workspace's own, made once).")
+    ] = None,
+) -> None:
+    """Export tasks with their instructions and splits (one row per task)."""
+    from paragon_data.export import export_dataset
+
+    ws = load_workspace(workspace)
+    with user_errors():
+        summary = export_dataset(ws, fmt, out, anonymize=anonymize, salt=salt)
+    console.print(
+        f"{summary.tasks} tasks, {summary.instructions} instructions -> {escape(str(summary.path))}"
+        + (" (worker ids anonymised)" if summary.anonymized else ""),
+        highlight=False,
+    )

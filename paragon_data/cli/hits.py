@@ -1,0 +1,123 @@
+"""``paragon-data make-hits`` and ``paragon-data simulate-workers``: crowd batches and a simulated crowd."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from paragon_data.cli.common import EXIT_USAGE, WorkspaceOption, console, err_console, load_workspace, user_errors
+from paragon_data.config import with_overrides
+
+
+def make_hits(
+    workspace: WorkspaceOption = Path("."),
+    tasks: Annotated[
+        int, typer.Option("--tasks", "-n", help="Pairs in the batch (a multiple of --pairs-per-hit).")
+    ] = 0,
+    pairs_per_hit: Annotated[
+        Optional[int], typer.Option("--pairs-per-hit", "-k", help="K: pairs per HIT (default: [hits]).")
+    ] = None,
+    assignments: Annotated[
+        Optional[int], typer.Option("--assignments", "-a", help="A: distinct workers per HIT (default: [hits]).")
+    ] = None,
+    reward: Annotated[
+        Optional[float], typer.Option("--reward", help="US dollars per assignment, whole cents (default: [hits]).")
+    ] = None,
+    gold_fraction: Annotated[
+        Optional[float], typer.Option("--gold-fraction", help="Share of pairs that are gold units (default: [hits]).")
+    ] = None,
+    image_base_url: Annotated[
+        Optional[str],
+        typer.Option("--image-base-url", help="URL the batch's images/ folder will be served from (default: none)."),
+    ] = None,
+    seconds_per_pair: Annotated[
+        Optional[float], typer.Option("--seconds-per-pair", help="Assumed seconds per pair, for the pay estimate.")
+    ] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Seed of task choice and order (default: [hits]).")] = None,
+    out: Annotated[
+        Optional[Path], typer.Option("--out", "-o", help="Batch folder to create (default: WS/hits/<batch_id>).")
+    ] = None,
+) -> None:
+    """Make a HIT batch from tasks not yet in any batch: MTurk layout, input CSV, HTMLQuestion XML, preview."""
+    from paragon_data.hits import build_batch
+
+    ws = load_workspace(workspace)
+    if tasks < 1:
+        err_console.print("[bold red]error:[/] --tasks N is required (the number of pairs in the batch)")
+        raise typer.Exit(code=EXIT_USAGE)
+    with user_errors():
+        config = with_overrides(
+            ws.config.hits,
+            pairs_per_hit=pairs_per_hit,
+            assignments=assignments,
+            reward_usd=reward,
+            gold_fraction=gold_fraction,
+            image_base_url=image_base_url,
+            seconds_per_pair=seconds_per_pair,
+            seed=seed,
+        )
+        summary = build_batch(ws, config, tasks, out=out)
+    cost = summary.cost
+    console.print(
+        f"batch {summary.batch_id}: {summary.n_hits} HITs x {config.pairs_per_hit} pairs, "
+        f"{config.assignments} assignments each, {summary.n_gold} gold units -> {escape(str(summary.folder))}",
+        highlight=False,
+    )
+    for category, count in sorted(summary.categories.items()):
+        console.print(f"  {category}: {count}", highlight=False)
+    console.print(
+        f"cost: {cost['assignments']} assignments x ${cost['reward_per_assignment']:.2f} = ${cost['rewards_total']:.2f}"
+        f" + MTurk fees ${cost['fees_total']:.2f} ({cost['fee_rate']:.0%}) = ${cost['total']:.2f}",
+        highlight=False,
+    )
+    console.print(
+        f"pay: ${cost['hourly_pay_usd']:.2f}/h at {cost['seconds_per_pair']:g} s per pair "
+        f"(fair: ${cost['fair_hourly_usd']:.2f}/h)",
+        highlight=False,
+    )
+    for warning in summary.warnings:
+        err_console.print(f"[bold yellow]warning:[/] {escape(warning)}", highlight=False, soft_wrap=True)
+
+
+def simulate_workers(
+    batch_dir: Annotated[Path, typer.Argument(help="A batch folder made by make-hits.")],
+    workers: Annotated[Optional[int], typer.Option("--workers", help="Simulated workers in the pool.")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Seed of the simulated crowd (default: [crowd]).")] = None,
+    bad_fraction: Annotated[
+        Optional[float], typer.Option("--bad-fraction", help="Share of bad workers (default: [crowd]).")
+    ] = None,
+    workspace: Annotated[
+        Optional[Path],
+        typer.Option("--workspace", "-w", help="The batch's workspace (default: the one batch.json names)."),
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace a results.csv that holds non-simulated answers.")
+    ] = False,
+) -> None:
+    """Fill every assignment of a batch with a simulated crowd: results.csv (MTurk format), simulated_workers.json."""
+    from paragon_data.crowd import simulate_batch
+    from paragon_data.hits import load_manifest
+
+    with user_errors():
+        manifest = load_manifest(batch_dir)
+    ws = load_workspace(workspace if workspace is not None else Path(manifest["workspace"]))
+    with user_errors():
+        config = with_overrides(ws.config.crowd, workers=workers, seed=seed, bad_fraction=bad_fraction)
+        columns = (TextColumn("simulating"), BarColumn(), MofNCompleteColumn(), TextColumn("HITs"), TimeElapsedColumn())
+        with Progress(*columns, console=console, transient=True) as progress:
+            bar = progress.add_task("hits", total=len(manifest["hits"]))
+            summary = simulate_batch(
+                batch_dir, ws, config, force=force, on_hit=lambda done, total: progress.update(bar, completed=done)
+            )
+    kinds = ", ".join(f"{kind} {count}" for kind, count in sorted(summary.kinds.items()))
+    console.print(
+        f"batch {summary.batch_id}: {summary.assignments} simulated assignments by {summary.workers_used} of "
+        f"{config.workers} workers ({kinds}) -> {escape(str(summary.results))}",
+        highlight=False,
+    )
+    console.print(f"  by kind: {json.dumps(summary.assignments_by_kind, sort_keys=True)}", highlight=False)

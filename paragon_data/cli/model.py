@@ -1,0 +1,181 @@
+"""``paragon-data train``, ``evaluate`` and ``predict``: the ParaGon model on a workspace."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from paragon_data.cli.common import WorkspaceOption, console, load_workspace, user_errors
+
+
+def _quiet_transformers() -> None:
+    """Keep transformers' weight-loading bars off the terminal (our own bar shows progress)."""
+    try:
+        from transformers.utils import logging
+
+        logging.disable_progress_bar()
+        logging.set_verbosity_error()
+    except ImportError:
+        pass
+
+
+def _workspace_for_rank(path: Path):
+    """The workspace; under torchrun only rank 0 opens it for writing (DuckDB allows one writer)."""
+    if int(os.environ.get("RANK", "0")) == 0:
+        return load_workspace(path)
+    from paragon_data.config import load_config
+    from paragon_data.workspace import CONFIG_NAME, Workspace
+
+    root = path.resolve()
+    with user_errors():
+        return Workspace(root=root, config=load_config(root / CONFIG_NAME))
+
+
+def train(
+    workspace: WorkspaceOption = Path("."),
+    recipe: Annotated[
+        str,
+        typer.Option("--recipe", "-r", help="A recipe file, or the name of a shipped one (pretrain, pretrain_gpu)."),
+    ] = "pretrain",
+    max_steps: Annotated[Optional[int], typer.Option(min=1, help="Override [train] max_steps.")] = None,
+    device: Annotated[Optional[str], typer.Option(help="Override [train] device: cpu, cuda, cuda:N.")] = None,
+    batch_size: Annotated[Optional[int], typer.Option(min=1, help="Override [train] batch_size.")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Override [train] seed.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run from its latest checkpoint.")] = False,
+    set_: Annotated[
+        Optional[list[str]],
+        typer.Option("--set", help="Override any recipe value: section.key=value (e.g. model.num_particles=16)."),
+    ] = None,
+    run_name: Annotated[Optional[str], typer.Option(help="Name the run instead of <recipe>-<hash>.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
+) -> None:
+    """Train the ParaGon model on the workspace's structured training split, as a recipe says."""
+    from paragon.training import load_recipe
+    from paragon.training import train as run_training
+
+    ws = _workspace_for_rank(workspace)
+    _quiet_transformers()
+    with user_errors():
+        resolved = load_recipe(recipe, set_ or []).with_overrides(
+            max_steps=max_steps, device=device, batch_size=batch_size, seed=seed
+        )
+        result = run_training(ws, resolved, resume=resume, run_name=run_name, progress=progress, console=console)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
+    console.print(
+        f"run {result.run_id}: steps {result.start_step} -> {result.step} on {result.n_examples} examples, "
+        f"loss {result.final_loss:.4f}, {result.samples_per_s:.1f} samples/s"
+        + (", stopped early" if result.stopped_early else "")
+    )
+    console.print(f"checkpoint {ws.relative(result.checkpoint)}")
+
+
+def evaluate(
+    workspace: WorkspaceOption = Path("."),
+    ckpt: Annotated[
+        list[str], typer.Option("--ckpt", "-c", help="Checkpoint: a .pt file, a run folder or a run id (repeatable).")
+    ] = ...,  # type: ignore[assignment]
+    split: Annotated[str, typer.Option(help="The split to evaluate on ('all' for every split).")] = "test",
+    source: Annotated[str, typer.Option(help="Instructions: template, human, or another source.")] = "template",
+    repeats: Annotated[int, typer.Option(min=1, help="Forward passes with different seeds.")] = 5,
+    seed: Annotated[int, typer.Option(help="Base seed of the repeats.")] = 0,
+    limit: Annotated[int, typer.Option(min=0, help="At most this many examples (0 = all).")] = 0,
+    batch_size: Annotated[int, typer.Option(min=1, help="Examples per forward pass.")] = 64,
+    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N.")] = "cpu",
+    relations: Annotated[bool, typer.Option(help="Also print success per relation.")] = True,
+) -> None:
+    """Success rate per category (single / comp / comp* x ambiguity) and per relation, over repeats."""
+    from paragon.data import DataSelection
+    from paragon.evaluation import evaluate as run_evaluation
+
+    ws = load_workspace(workspace)
+    _quiet_transformers()
+    with user_errors():
+        selection = DataSelection(split=None if split == "all" else split, source=source, limit=limit)
+        results = [run_evaluation(ws, c, selection, repeats, seed, batch_size, device) for c in ckpt]
+    console.print(
+        _metrics_table(results, f"success (%) on {source}/{split}, mean ± std over {repeats} repeats", relations)
+    )
+    console.print("stored in evaluation_runs, evaluation_metrics and predictions")
+
+
+GROUPS = (
+    ("overall", "all"),
+    ("category", "single"),
+    ("category", "comp"),
+    ("category", "comp*"),
+    *(("cell", f"{c}/{a}") for a in ("unambiguous", "ambiguous") for c in ("single", "comp", "comp*")),
+)
+
+
+def _metrics_table(results: list, title: str, relations: bool) -> Table:
+    """One row per group (overall, category, category x ambiguity, relation), one column per checkpoint."""
+    table = Table(title=title)
+    table.add_column("group")
+    for r in results:
+        table.add_column(f"{r.eval_id}\n{r.checkpoint.parent.name}/{r.checkpoint.stem}", justify="right")
+    groups = list(GROUPS)
+    if relations:
+        groups += sorted(
+            {(m.group_kind, m.group_name) for r in results for m in r.metrics if m.group_kind == "relation"}
+        )
+    for kind, name in groups:
+        cells = []
+        for r in results:
+            m = next((m for m in r.metrics if m.group_kind == kind and m.group_name == name), None)
+            cells.append(f"{100 * m.success:.1f} ± {100 * m.success_std:.1f} (n={m.n_examples})" if m else "-")
+        if any(c != "-" for c in cells):
+            table.add_row(name if kind != "relation" else f"relation {name}", *cells)
+    return table
+
+
+def predict(
+    workspace: WorkspaceOption = Path("."),
+    ckpt: Annotated[str, typer.Option("--ckpt", "-c", help="Checkpoint: a .pt file, a run folder or a run id.")] = ...,  # type: ignore[assignment]
+    task: Annotated[str, typer.Option("--task", "-t", help="The task id (its scene and before image).")] = ...,  # type: ignore[assignment]
+    instruction: Annotated[str, typer.Option("--instruction", "-i", help="The instruction to follow.")] = ...,  # type: ignore[assignment]
+    out: Annotated[
+        Optional[Path], typer.Option(help="PNG to write (default: reports/predict/<task>-<hash>.png).")
+    ] = None,
+    top: Annotated[int, typer.Option(min=1, help="Placements to print.")] = 5,
+    seed: Annotated[int, typer.Option(help="Seed of the particle draws.")] = 0,
+    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N.")] = "cpu",
+) -> None:
+    """Print the top placements for one task and instruction, and draw the particles on its before image."""
+    from paragon.predict import predict as run_predict
+
+    ws = load_workspace(workspace)
+    _quiet_transformers()
+    with user_errors():
+        result = run_predict(ws, ckpt, task, instruction, out=out, seed=seed, device=device)
+    table = Table(title=f"top {min(top, len(result.placements))} of {len(result.placements)} particles")
+    for column in ("rank", "x (m)", "y (m)", "u (px)", "v (px)", "weight", "satisfies"):
+        table.add_column(column, justify="right")
+    for rank, p in enumerate(result.placements[:top], start=1):
+        table.add_row(
+            str(rank),
+            f"{p.x:.3f}",
+            f"{p.y:.3f}",
+            f"{p.u:.0f}",
+            f"{p.v:.0f}",
+            f"{p.weight:.3f}",
+            "yes" if p.satisfies else "no",
+        )
+    console.print(table)
+    console.print(f"success {100 * result.success:.1f}% (weight of the particles satisfying the task's program)")
+    if result.attention is not None and result.tokens:
+        tokens = result.tokens
+
+        def top(weights) -> str:
+            k = int(weights.argmax())
+            return f"{tokens[k]!r} ({weights[k]:.2f})"
+
+        console.print(f"parser: subject {top(result.attention['subject'])}", highlight=False)
+        for n, (obj, rel) in enumerate(zip(result.attention["objects"], result.attention["relations"]), start=1):
+            console.print(f"  slot {n}: object {top(obj)}, relation {top(rel)}", highlight=False)
+    if result.image is not None:
+        console.print(f"image {result.image}")

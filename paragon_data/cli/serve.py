@@ -1,0 +1,153 @@
+"""``paragon-data serve`` and ``paragon-data export-results``: collect a batch's answers without MTurk."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from paragon_data.cli.common import console, err_console, user_errors
+from paragon_data.config import ConfigError, ServeConfig, load_config, with_overrides
+
+BatchDirArgument = Annotated[
+    Path, typer.Argument(help="The batch folder written by make-hits (holds batch.json).", show_default=False)
+]
+
+
+def serve_config_for(batch_dir: Path) -> ServeConfig:
+    """``[serve]`` of the workspace the batch came from (batch.json names it), else the defaults."""
+    import json
+
+    try:
+        workspace = json.loads((batch_dir / "batch.json").read_text(encoding="utf-8")).get("workspace")
+    except (OSError, ValueError):
+        return ServeConfig()
+    toml = Path(str(workspace or "")) / "paragon.toml"
+    if not workspace or not toml.is_file():
+        return ServeConfig()
+    return load_config(toml).serve
+
+
+def serve(
+    batch_dir: BatchDirArgument,
+    port: Annotated[
+        Optional[int], typer.Option(help="TCP port (default: the workspace config serve.port, 8000).")
+    ] = None,
+    host: Annotated[Optional[str], typer.Option(help="Address to listen on (default 127.0.0.1).")] = None,
+    annotators: Annotated[
+        Optional[int], typer.Option(min=0, help="Link annotators to have; more are added on a restart.")
+    ] = None,
+    timeout_minutes: Annotated[
+        Optional[float], typer.Option(help="A HIT not submitted this long after it was handed out is offered again.")
+    ] = None,
+    completion_url: Annotated[
+        str, typer.Option(help="Prolific completion URL; turns Prolific entry (/p?PROLIFIC_PID=...) on.")
+    ] = "",
+    completion_code: Annotated[
+        str, typer.Option(help="Completion code to send Prolific participants with (default: stored or random).")
+    ] = "",
+    max_hits: Annotated[
+        Optional[int], typer.Option(min=0, help="HITs one annotator may submit (0 = no limit).")
+    ] = None,
+    public_url: Annotated[
+        str, typer.Option(help="Base URL annotators reach the server at, if not http://HOST:PORT (a proxy).")
+    ] = "",
+    access_log: Annotated[
+        bool, typer.Option(help="Log every request (the log then holds annotators' tokens).")
+    ] = False,
+) -> None:
+    """Serve a batch's HITs to annotators over HTTP and store every answer durably.
+
+    Links go to BATCH_DIR/serve_links.txt (private, 0600); answers to BATCH_DIR/collect.sqlite.
+    Stop with Ctrl-C; a restart continues where it stopped.
+    """
+    import uvicorn
+
+    from paragon_data.serve.app import ServeSettings, create_app
+    from paragon_data.serve.links import prepare_links
+
+    batch_dir = batch_dir.resolve()
+    with user_errors():
+        config = with_overrides(
+            serve_config_for(batch_dir),
+            port=port,
+            host=host,
+            annotators=annotators,
+            timeout_minutes=timeout_minutes,
+            max_hits_per_annotator=max_hits,
+        )
+        settings = ServeSettings(
+            timeout_minutes=config.timeout_minutes,
+            completion_url=completion_url,
+            completion_code=completion_code,
+            max_hits_per_annotator=config.max_hits_per_annotator,
+            recent_answers=config.recent_answers,
+        )
+        try:
+            app = create_app(batch_dir, settings)
+        except RuntimeError as error:  # StoreError: the store belongs to another batch
+            raise ConfigError(str(error)) from error
+        collector = app.state.collector
+        shown_host = f"[{config.host}]" if ":" in config.host else config.host
+        base_url = public_url or f"http://{shown_host}:{config.port}"
+        links = prepare_links(collector.store, batch_dir, base_url, config.annotators, bool(completion_url))
+    batch = collector.batch
+    console.print(
+        f"batch {batch.batch_id}: {len(batch.hits)} HITs x {batch.assignments} assignments, "
+        f"{batch.pairs_per_hit} pairs per HIT; answers go to {collector.store.path}",
+        highlight=False,
+        soft_wrap=True,
+    )
+    console.print(f"links (also in {links.path}, keep it private):", highlight=False, soft_wrap=True)
+    for line in links.lines():
+        label, url = line.split("\t", 1)
+        console.print(f"  {label:<9} {url}", highlight=False, soft_wrap=True)
+    if completion_url:
+        console.print(f"Prolific completion code: {collector.completion_code}", highlight=False)
+    console.print(f"serving on http://{shown_host}:{config.port} (Ctrl-C to stop)", highlight=False)
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app,
+            host=config.host,
+            port=config.port,
+            log_level="warning",
+            access_log=access_log,
+            server_header=False,
+            timeout_graceful_shutdown=5,
+        )
+    )
+    server.run()
+    if not server.started:
+        err_console.print(f"[bold red]error:[/] could not listen on {config.host}:{config.port}", highlight=False)
+        raise typer.Exit(code=1)
+
+
+def export_results(
+    batch_dir: BatchDirArgument,
+    out: Annotated[Optional[Path], typer.Option(help="Where to write (default: BATCH_DIR/results.csv).")] = None,
+) -> None:
+    """Write the answers collected by serve as MTurk batch results (BATCH_DIR/results.csv).
+
+    Safe while the server runs: it reads a consistent snapshot of the store.
+    """
+    from paragon_data.serve.batch import load_batch
+    from paragon_data.serve.export import export_results as write
+    from paragon_data.serve.store import STORE_NAME, Store
+
+    with user_errors():
+        batch = load_batch(batch_dir)
+        store_path = batch.folder / STORE_NAME
+        if not store_path.is_file():
+            raise ValueError(
+                f"{store_path} does not exist: nothing was collected; start with: paragon-data serve {batch_dir}"
+            )
+        try:
+            store = Store(store_path, batch.batch_id)
+        except RuntimeError as error:
+            raise ConfigError(str(error)) from error
+        try:
+            path, rows = write(batch, store, out)
+        finally:
+            store.close()
+    console.print(f"wrote {rows} answers to {path}", highlight=False)

@@ -1,0 +1,494 @@
+"""Loading staged files into the workspace: transactional, idempotent, lossless.
+
+One transaction per file. Inside it, on the rows ``parse.stage_file`` staged:
+
+1. **raw rows**: every row goes to ``ingest_raw_rows`` with its provenance (file hash, row and
+   line number) unless the very same row (``row_hash``: md5 of its non-empty fields, sorted) is
+   already stored; a file ingested twice, or one overlapping an earlier download, adds nothing.
+2. **assignments**: keyed by AssignmentId. The last row of an assignment in the file is its
+   version there. A version not seen before is *new* (inserted) or *updated* (it replaces the
+   stored one: Submitted -> Approved); a Submitted version seen after an Approved/Rejected one is
+   *stale*: kept in ``assignment_history`` with ``applied = false``, not applied. Every distinct
+   version goes to ``assignment_history``.
+3. **answers**: pair k of an assignment (fields ``task_id_k``, ``instruction_k``, ``seconds_k``,
+   ``pasted_k`` from ``Answer.taskAnswers`` JSON, flattened ``Answer.*`` columns, or, for the task
+   id, ``Input.task_id_k``, in that order of precedence) is mapped to its task (``tasks``) and batch
+   (answer or Input ``batch_id``, the ``paragon:<channel>:<batch_id>`` RequesterAnnotation, or the
+   HIT's units in ``hit_units``). What cannot be mapped goes to ``ingest_quarantine`` with the
+   reason; quarantined answers are mapped again whenever their file is ingested again.
+
+Any error rolls the whole file back. Source and channel: ``simulated`` for rows annotated
+``paragon:simulated:`` or from ``SIM`` workers; otherwise ``human``, channel ``serve`` for
+``paragon:serve:`` rows and ``mturk`` for everything else.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable
+
+import duckdb
+
+from paragon_data.ingest.mturk_values import sql_macros, sql_time
+from paragon_data.ingest.parse import STAGE, StagedFile, stage_file
+
+__all__ = ["FileSummary", "ingest_files", "ingest_file", "table_exists"]
+
+_PAIR_FIELD = re.compile(r"^(task_id|instruction|seconds|pasted)_(\d+)$")
+_STATUS_RANK = "CASE {} WHEN 'Approved' THEN 2 WHEN 'Rejected' THEN 2 WHEN 'Submitted' THEN 1 ELSE 0 END"
+RATE_COLUMNS = ("LifetimeApprovalRate", "Last30DaysApprovalRate", "Last7DaysApprovalRate")
+TIME_COLUMNS = {
+    "accept_time": "AcceptTime",
+    "submit_time": "SubmitTime",
+    "auto_approval_time": "AutoApprovalTime",
+    "approval_time": "ApprovalTime",
+    "rejection_time": "RejectionTime",
+}
+
+
+@dataclass
+class FileSummary:
+    """What ingesting one file did."""
+
+    file: str
+    sha256: str
+    format: str
+    rows: int
+    assignments_new: int = 0
+    assignments_updated: int = 0
+    assignments_unchanged: int = 0
+    assignments_stale: int = 0
+    raw_rows_new: int = 0
+    answers: int = 0  # answers of this file's assignments now in the answers table
+    answers_new: int = 0
+    quarantined: int = 0  # quarantine entries for this file's rows
+    unparsed_values: int = 0  # non-empty times/rewards/rates that did not parse (kept raw)
+    seconds: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def table_exists(con: duckdb.DuckDBPyConnection, name: str) -> bool:
+    return bool(
+        con.execute(
+            "SELECT count(*) FROM information_schema.tables WHERE table_name = ? AND table_schema = 'main'", [name]
+        ).fetchone()[0]
+    )
+
+
+def _q(text: str) -> str:
+    return "'" + text.replace("'", "''") + "'"
+
+
+def _ident(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+def _col(columns: set[str], name: str) -> str:
+    """The staged column ``name`` as an expression (NULL when the file lacks it)."""
+    return f"nullif(trim({_ident(name)}), '')" if name in columns else "CAST(NULL AS VARCHAR)"
+
+
+def ingest_files(con: duckdb.DuckDBPyConnection, paths: Iterable[Path], root: Path | None = None) -> list[FileSummary]:
+    """Ingest each file in its own transaction; stops at the first file that fails (earlier ones stay)."""
+    return [ingest_file(con, Path(p), root=root) for p in paths]
+
+
+def ingest_file(con: duckdb.DuckDBPyConnection, path: Path, root: Path | None = None) -> FileSummary:
+    """Ingest one file in one transaction; on any error the database is as it was.
+
+    Raises:
+        IngestError: the file is malformed (names file, line and column).
+    """
+    started = time.perf_counter()
+    con.execute(sql_macros())
+    try:
+        # Staging and mapping only touch temporary tables: a failed read must not abort the
+        # transaction, and DuckDB builds large temporary tables much faster outside one.
+        staged = stage_file(con, path)
+        _build_rows(con, staged, set(staged.columns))
+        _build_pairs(con)
+        con.execute("BEGIN TRANSACTION")
+        try:
+            summary = _load_staged(con, staged, root)
+            con.execute("COMMIT")
+        except BaseException:
+            con.execute("ROLLBACK")
+            raise
+    finally:
+        for table in (STAGE, "ingest_rows", "ingest_pairs", "ingest_current", "ingest_mapped", "ingest_old_quarantine"):
+            con.execute(f"DROP TABLE IF EXISTS temp.{table}")
+    summary.seconds = round(time.perf_counter() - started, 4)
+    return summary
+
+
+def _display_path(path: Path, root: Path | None) -> str:
+    path = path.resolve()
+    if root is not None:
+        try:
+            return path.relative_to(root.resolve()).as_posix()
+        except ValueError:
+            pass
+    return str(path)
+
+
+def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path | None) -> FileSummary:
+    now = datetime.now(timezone.utc).replace(tzinfo=None)
+    summary = FileSummary(file=staged.name, sha256=staged.sha256, format=staged.format, rows=staged.n_rows)
+    summary.notes.extend(staged.notes)
+    summary.unparsed_values = con.execute("SELECT coalesce(sum(_unparsed), 0) FROM ingest_rows").fetchone()[0]
+
+    # Raw rows: the same row (any file) is stored once.
+    summary.raw_rows_new = con.execute(
+        """INSERT INTO ingest_raw_rows
+           SELECT _row_hash, ?, _row_number, _line_number, assignment_id, _raw FROM ingest_rows r
+           WHERE NOT EXISTS (SELECT 1 FROM ingest_raw_rows x WHERE x.row_hash = r._row_hash)
+           QUALIFY row_number() OVER (PARTITION BY _row_hash ORDER BY _row_number) = 1""",
+        [staged.sha256],
+    ).fetchone()[0]
+
+    rank_new, rank_old = _STATUS_RANK.format("c.status"), _STATUS_RANK.format("a.status")
+    con.execute(
+        f"""CREATE TEMP TABLE ingest_current AS
+            SELECT c.*, a.first_ingested_at AS _first_ingested_at, b.batch_id, coalesce(b.n_pairs, 0) AS n_pairs,
+                   CASE WHEN a.assignment_id IS NULL THEN 'new'
+                        WHEN a.version_hash = c._version THEN 'unchanged'
+                        WHEN c._version IN (SELECT version_hash FROM assignment_history h
+                                            WHERE h.assignment_id = c.assignment_id) THEN 'seen'
+                        WHEN {rank_new} >= {rank_old} THEN 'updated'
+                        ELSE 'stale' END AS _outcome
+            FROM (SELECT * FROM ingest_rows WHERE assignment_id IS NOT NULL
+                  QUALIFY row_number() OVER (PARTITION BY assignment_id ORDER BY _row_number DESC) = 1) c
+            LEFT JOIN assignments a USING (assignment_id)
+            LEFT JOIN (SELECT _row_number, min(batch_id) AS batch_id, count(*) FILTER (WHERE position > 0) AS n_pairs
+                       FROM ingest_pairs GROUP BY 1) b USING (_row_number)"""
+    )
+    outcomes = dict(con.execute("SELECT _outcome, count(*) FROM ingest_current GROUP BY 1").fetchall())
+    summary.assignments_new = outcomes.get("new", 0)
+    summary.assignments_updated = outcomes.get("updated", 0)
+    summary.assignments_unchanged = outcomes.get("unchanged", 0) + outcomes.get("seen", 0)
+    summary.assignments_stale = outcomes.get("stale", 0)
+
+    # History: every version not seen before, in file order.
+    con.execute(
+        """INSERT INTO assignment_history
+           SELECT r.assignment_id,
+                  coalesce(m.version, 0) + row_number() OVER (PARTITION BY r.assignment_id ORDER BY r._row_number),
+                  r._version, r._row_hash, r.status, r.approval_time, r.rejection_time, r.requester_feedback, ?,
+                  r._row_number, coalesce(c._outcome IN ('new', 'updated') AND c._row_number = r._row_number, false), ?
+           FROM (SELECT * FROM ingest_rows WHERE assignment_id IS NOT NULL
+                 QUALIFY row_number() OVER (PARTITION BY assignment_id, _version ORDER BY _row_number DESC) = 1) r
+           LEFT JOIN ingest_current c USING (assignment_id)
+           LEFT JOIN (SELECT assignment_id, max(version) AS version FROM assignment_history GROUP BY 1) m
+             USING (assignment_id)
+           WHERE c._outcome <> 'unchanged'
+             AND NOT EXISTS (SELECT 1 FROM assignment_history h
+                             WHERE h.assignment_id = r.assignment_id AND h.version_hash = r._version)""",
+        [staged.sha256, now],
+    )
+
+    # Assignments: insert new versions, replace updated ones.
+    con.execute(
+        "DELETE FROM assignments WHERE assignment_id IN "
+        "(SELECT assignment_id FROM ingest_current WHERE _outcome = 'updated')"
+    )
+    con.execute(
+        """INSERT INTO assignments
+           SELECT assignment_id, hit_id, hit_type_id, batch_id, worker_id, status, title, reward_usd,
+                  requester_annotation, accept_time, submit_time, auto_approval_time, approval_time,
+                  rejection_time, requester_feedback, work_time_seconds, lifetime_approval_rate,
+                  lifetime_approved, lifetime_total, last30_approval_rate, last7_approval_rate, channel, source,
+                  n_pairs, _version, _row_hash, ?, _row_number, coalesce(_first_ingested_at, ?), ?
+           FROM ingest_current WHERE _outcome IN ('new', 'updated')""",
+        [staged.sha256, now, now],
+    )
+
+    # Answers and quarantine: redone for every assignment whose stored version is this file's
+    # (so quarantined answers are mapped again), added for new ones.
+    con.execute(
+        """CREATE TEMP TABLE ingest_mapped AS
+           SELECT assignment_id, _outcome FROM ingest_current WHERE _outcome IN ('new', 'updated', 'unchanged')"""
+    )
+    redo = "(SELECT assignment_id FROM ingest_mapped WHERE _outcome <> 'new')"
+    before = con.execute(f"SELECT count(*) FROM answers WHERE assignment_id IN {redo}").fetchone()[0]
+    if before:
+        con.execute(f"DELETE FROM answers WHERE assignment_id IN {redo}")
+    row_keys = "(SELECT 'row:' || _row_hash FROM ingest_rows WHERE assignment_id IS NULL)"
+    con.execute(
+        f"""CREATE TEMP TABLE ingest_old_quarantine AS
+            SELECT quarantine_key, position, quarantined_at FROM ingest_quarantine
+            WHERE quarantine_key IN {redo} OR quarantine_key IN {row_keys}"""
+    )
+    con.execute(f"DELETE FROM ingest_quarantine WHERE quarantine_key IN {redo} OR quarantine_key IN {row_keys}")
+    summary.answers = con.execute(
+        """INSERT INTO answers
+           SELECT p.assignment_id || '-' || CAST(p.position AS VARCHAR), p.assignment_id, p.position, p.task_id,
+                  p.scene_id, p.batch_id, p.map_hit_id, p.worker_id, p.instruction, p.seconds, p.pasted, p.gold,
+                  p.source, p.channel
+           FROM ingest_pairs p JOIN ingest_current c USING (assignment_id, _row_number)
+           WHERE p.reason IS NULL AND c._outcome IN ('new', 'updated', 'unchanged')"""
+    ).fetchone()[0]
+    summary.answers_new = max(0, summary.answers - before)
+    con.execute(
+        """INSERT INTO ingest_quarantine
+           SELECT q.*, coalesce(o.quarantined_at, ?) FROM (
+               SELECT coalesce(p.assignment_id, 'row:' || p._row_hash) AS quarantine_key, p.position,
+                      p.assignment_id, p.task_id, p.reason, p._row_hash, ?, p._row_number, p._line_number
+               FROM ingest_pairs p LEFT JOIN ingest_current c USING (assignment_id, _row_number)
+               WHERE p.reason IS NOT NULL
+                 AND (p.assignment_id IS NULL OR c._outcome IN ('new', 'updated', 'unchanged'))
+               QUALIFY row_number() OVER (PARTITION BY coalesce(p.assignment_id, 'row:' || p._row_hash), p.position
+                                          ORDER BY p._row_number DESC) = 1) q
+           LEFT JOIN ingest_old_quarantine o USING (quarantine_key, position)""",
+        [now, staged.sha256],
+    )
+    summary.quarantined = con.execute(
+        """SELECT count(*) FROM ingest_pairs p LEFT JOIN ingest_current c USING (assignment_id, _row_number)
+           WHERE p.reason IS NOT NULL AND (p.assignment_id IS NULL OR c._outcome IS NOT NULL)"""
+    ).fetchone()[0]
+
+    path = staged.path
+    con.execute(
+        """INSERT INTO ingest_files VALUES (?, ?, ?, ?, ?, ?, ?, ?, 1, ?)
+           ON CONFLICT (file_sha256) DO UPDATE SET file_name = excluded.file_name, path = excluded.path,
+               last_ingested_at = excluded.last_ingested_at, times_ingested = ingest_files.times_ingested + 1,
+               summary = excluded.summary""",
+        [
+            staged.sha256,
+            staged.name,
+            _display_path(path, root),
+            staged.format,
+            json.dumps(staged.columns, ensure_ascii=False),
+            staged.n_rows,
+            now,
+            now,
+            json.dumps({k: v for k, v in summary.as_dict().items() if k not in ("notes", "seconds")}),
+        ],
+    )
+    return summary
+
+
+def _pair_positions(con: duckdb.DuckDBPyConnection, staged: StagedFile) -> list[int]:
+    """Every pair index k named by the header (``Answer.*_k``, ``Input.task_id_k``) or, for files
+    without such columns (API answers), by the keys of ``Answer.taskAnswers``."""
+    positions = set()
+    for name in staged.columns:
+        for prefix in ("Answer.", "Input."):
+            if name.startswith(prefix):
+                match = _PAIR_FIELD.match(name[len(prefix) :])
+                if match and (prefix == "Answer." or match.group(1) == "task_id"):
+                    positions.add(int(match.group(2)))
+    if not positions and "Answer.taskAnswers" in staged.columns:
+        keys = con.execute(
+            f"""SELECT DISTINCT unnest(json_keys(try(CAST(CASE WHEN ltrim(t)[1] = '[' THEN t END AS JSON)->0)))
+                FROM (SELECT {_ident("Answer.taskAnswers")} AS t FROM {STAGE})"""
+        ).fetchall()
+        keys += con.execute(
+            f"""SELECT DISTINCT unnest(json_keys(try(CAST(CASE WHEN ltrim(t)[1] = '{{' THEN t END AS JSON))))
+                FROM (SELECT {_ident("Answer.taskAnswers")} AS t FROM {STAGE})"""
+        ).fetchall()
+        for (key,) in keys:
+            match = _PAIR_FIELD.match(key or "")
+            if match:
+                positions.add(int(match.group(2)))
+    return sorted(positions)
+
+
+def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set[str]) -> None:
+    """``ingest_rows``: one typed row per staged row, its hashes and its pairs (a list of structs)."""
+    c = lambda name: _col(columns, name)  # noqa: E731
+    positions = _pair_positions(con, staged)
+    fields = ["batch_id", "hit_id"] + [
+        f"{f}_{k}" for k in positions for f in ("task_id", "instruction", "seconds", "pasted")
+    ]
+    index = {name: i + 1 for i, name in enumerate(fields)}
+    if "Answer.taskAnswers" in columns:
+        ta = _ident("Answer.taskAnswers")
+        paths = "[" + ", ".join(_q(f"$[0].{f}") for f in fields) + "]"
+        task_answers = (
+            f"CASE WHEN nullif(trim({ta}), '') IS NULL THEN NULL "
+            f"WHEN ltrim({ta})[1] = '{{' THEN '[' || {ta} || ']' ELSE {ta} END"
+        )
+        values = f"try(json_extract_string(_ta, {paths}))"
+    else:
+        task_answers, values = "CAST(NULL AS VARCHAR)", "CAST(NULL AS VARCHAR[])"
+
+    def answer(name: str) -> str:
+        flat = _col(columns, f"Answer.{name}")
+        return f"coalesce(nullif(_av[{index[name]}], ''), {flat})" if name in index else flat
+
+    pairs = ", ".join(
+        f"""{{'position': {k}, 'answer_task_id': nullif(trim({answer(f"task_id_{k}")}), ''),
+              'input_task_id': {c(f"Input.task_id_{k}")},
+              'instruction': coalesce(_av[{index[f"instruction_{k}"]}], {_raw_col(columns, f"Answer.instruction_{k}")}),
+              'seconds': TRY_CAST({answer(f"seconds_{k}")} AS DOUBLE),
+              'pasted': TRY_CAST({answer(f"pasted_{k}")} AS BOOLEAN)}}"""
+        for k in positions
+    )
+    pairs_expr = (
+        f"list_filter([{pairs}], lambda p: p.answer_task_id IS NOT NULL OR nullif(p.instruction, '') IS NOT NULL "
+        "OR p.input_task_id IS NOT NULL)"
+        if positions
+        else "CAST([] AS STRUCT(position INTEGER, answer_task_id VARCHAR, input_task_id VARCHAR, instruction VARCHAR, "
+        "seconds DOUBLE, pasted BOOLEAN)[])"
+    )
+    time_exprs = []
+    for dst, src in TIME_COLUMNS.items():
+        samples = []
+        if src in columns:
+            samples = [
+                r[0]
+                for r in con.execute(
+                    f"SELECT {_ident(src)} FROM {STAGE} WHERE {_ident(src)} <> '' LIMIT 200"
+                ).fetchall()
+            ]
+        time_exprs.append(f"{sql_time(c(src), samples)} AS {dst}")
+    times = ", ".join(time_exprs)
+    checks = [
+        f"({src} IS NOT NULL AND {dst} IS NULL)"
+        for dst, src in zip(TIME_COLUMNS, ("_t_" + v for v in TIME_COLUMNS.values()))
+    ]
+    checks.append("(_t_Reward IS NOT NULL AND reward_usd IS NULL)")
+    checks += [f"(_t_{r} IS NOT NULL AND mturk_rate_total(_t_{r}) IS NULL)" for r in RATE_COLUMNS]
+    unparsed = " + ".join(f"CAST({check} AS INTEGER)" for check in checks)
+    text_cols = ", ".join(f"{c(src)} AS _t_{src}" for src in (*TIME_COLUMNS.values(), "Reward", *RATE_COLUMNS))
+    sim = (
+        f"(coalesce(mturk_channel({c('RequesterAnnotation')}) = 'simulated', false) "
+        f"OR coalesce(starts_with({c('WorkerId')}, 'SIM'), false))"
+    )
+    version = (
+        "md5(concat_ws(chr(31), status, hit_id, worker_id, CAST(accept_time AS VARCHAR), CAST(submit_time AS VARCHAR), "
+        "CAST(approval_time AS VARCHAR), CAST(rejection_time AS VARCHAR), requester_feedback, "
+        "CAST(_pairs AS VARCHAR), _ta))"
+    )
+    con.execute(
+        f"""CREATE TEMP TABLE ingest_rows AS
+            WITH n AS (
+                -- Row and line numbers on a narrow projection: a window over every column would
+                -- materialise the whole file again.
+                SELECT rowid AS _rid, row_number() OVER (ORDER BY rowid) AS _rn,
+                       coalesce(_line, {staged.header_lines + 1} + coalesce(sum(1 + _nl) OVER (
+                           ORDER BY rowid ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING), 0)) AS _ln
+                FROM {STAGE}
+            ), s AS (
+                SELECT st.*, n._rn, n._ln FROM {STAGE} st JOIN n ON n._rid = st.rowid
+            ), t AS (
+                SELECT CAST(_rn AS INTEGER) AS _row_number, CAST(_ln AS INTEGER) AS _line_number,
+                       _raw, md5(_raw) AS _row_hash,
+                       {c("AssignmentId")} AS assignment_id, {c("HITId")} AS hit_id, {c("HITTypeId")} AS hit_type_id,
+                       {c("WorkerId")} AS worker_id, {c("AssignmentStatus")} AS status, {c("Title")} AS title,
+                       mturk_reward({c("Reward")}) AS reward_usd, {c("RequesterAnnotation")} AS requester_annotation,
+                       {times}, {c("RequesterFeedback")} AS requester_feedback,
+                       TRY_CAST({c("WorkTimeInSeconds")} AS DOUBLE) AS work_time_seconds,
+                       mturk_rate({c("LifetimeApprovalRate")}) AS lifetime_approval_rate,
+                       mturk_rate_approved({c("LifetimeApprovalRate")}) AS lifetime_approved,
+                       mturk_rate_total({c("LifetimeApprovalRate")}) AS lifetime_total,
+                       mturk_rate({c("Last30DaysApprovalRate")}) AS last30_approval_rate,
+                       mturk_rate({c("Last7DaysApprovalRate")}) AS last7_approval_rate,
+                       CASE WHEN {sim} THEN 'simulated'
+                            ELSE coalesce(mturk_channel({c("RequesterAnnotation")}), 'mturk') END AS channel,
+                       CASE WHEN {sim} THEN 'simulated' ELSE 'human' END AS source,
+                       mturk_batch({c("RequesterAnnotation")}) AS _annotation_batch,
+                       {c("Input.batch_id")} AS _input_batch, {c("Input.hit_id")} AS _input_hit,
+                       {text_cols},
+                       {task_answers} AS _ta,
+                       {values} AS _av,
+                       * EXCLUDE (_raw, _line, _nl, _rn, _ln)
+                FROM s
+            ), u AS (
+                SELECT *, {pairs_expr} AS _pairs,
+                       nullif(trim({answer("batch_id")}), '') AS _answer_batch,
+                       nullif(trim({answer("hit_id")}), '') AS _answer_hit,
+                       (_ta IS NOT NULL AND _av IS NULL) AS _task_answers_invalid
+                FROM t
+            )
+            SELECT _row_number, _line_number, _raw, _row_hash, assignment_id, hit_id, hit_type_id, worker_id, status,
+                   title, reward_usd, requester_annotation, {", ".join(TIME_COLUMNS)}, requester_feedback,
+                   work_time_seconds, lifetime_approval_rate, lifetime_approved, lifetime_total, last30_approval_rate,
+                   last7_approval_rate, channel, source, _annotation_batch, _input_batch, _input_hit, _answer_batch,
+                   _answer_hit, _pairs, _task_answers_invalid, {unparsed} AS _unparsed, {version} AS _version
+            FROM u"""
+    )
+
+
+def _raw_col(columns: set[str], name: str) -> str:
+    """The staged column ``name`` untrimmed (answer texts are kept exactly as written)."""
+    return _ident(name) if name in columns else "CAST(NULL AS VARCHAR)"
+
+
+def _build_pairs(con: duckdb.DuckDBPyConnection) -> None:
+    """``ingest_pairs``: one row per (row, k) mapped to task and batch, or with the reason it is not."""
+    has_units = table_exists(con, "hit_units")
+    has_batches = table_exists(con, "hit_batches")
+    units = (
+        "(SELECT batch_id, task_id, bool_or(gold) AS gold FROM hit_units GROUP BY ALL)"
+        if has_units
+        else "(SELECT NULL::VARCHAR AS batch_id, NULL::VARCHAR AS task_id, NULL::BOOLEAN AS gold WHERE false)"
+    )
+    hit_batch = (
+        "(SELECT hit_id, min(batch_id) AS batch_id FROM hit_units GROUP BY ALL)"
+        if has_units
+        else "(SELECT NULL::VARCHAR AS hit_id, NULL::VARCHAR AS batch_id WHERE false)"
+    )
+    batch_check = (
+        "WHEN p.batch_id NOT IN (SELECT batch_id FROM hit_batches) "
+        "THEN 'batch ' || p.batch_id || ' was not made in this workspace (no hit_batches row)' "
+        if has_batches
+        else ""
+    )
+    unit_check = (
+        "WHEN u.task_id IS NULL AND p.batch_id IN (SELECT batch_id FROM units) "
+        "THEN 'task ' || p.task_id || ' is not a unit of batch ' || p.batch_id || ' (hit_units)' "
+        if has_units
+        else ""
+    )
+    con.execute(
+        f"""CREATE TEMP TABLE ingest_pairs AS
+            WITH units AS {units}, hit_batch AS {hit_batch},
+            p0 AS (
+                SELECT _row_number, _line_number, _row_hash, assignment_id, worker_id, source, channel,
+                       coalesce(_answer_hit, _input_hit, hit_id) AS map_hit_id,
+                       coalesce(_answer_batch, _input_batch, _annotation_batch) AS given_batch,
+                       unnest(_pairs) AS pair
+                FROM ingest_rows
+            ),
+            p AS (
+                SELECT p0.* EXCLUDE (pair, given_batch), pair.position AS position,
+                       pair.answer_task_id, pair.input_task_id, pair.instruction, pair.seconds, pair.pasted,
+                       coalesce(pair.answer_task_id, pair.input_task_id) AS task_id,
+                       coalesce(given_batch, hb.batch_id) AS batch_id
+                FROM p0 LEFT JOIN hit_batch hb ON hb.hit_id = p0.map_hit_id
+            )
+            SELECT p.*, t.scene_id, coalesce(u.gold, false) AS gold,
+                   CASE WHEN p.task_id IS NULL
+                          THEN 'pair ' || p.position || ': no task_id_' || p.position
+                               || ' in the answer or Input columns'
+                        WHEN p.answer_task_id <> p.input_task_id
+                          THEN 'pair ' || p.position || ': answer task_id ' || p.answer_task_id
+                               || ' differs from Input.task_id_' || p.position || ' ' || p.input_task_id
+                        WHEN t.task_id IS NULL THEN 'task ' || p.task_id || ' is not in this workspace'
+                        WHEN p.batch_id IS NULL
+                          THEN 'no batch: no batch_id field, paragon RequesterAnnotation or known HIT'
+                        {batch_check}
+                        {unit_check}
+                        WHEN p.map_hit_id IS NULL THEN 'no HIT id'
+                   END AS reason
+            FROM p
+            LEFT JOIN tasks t ON t.task_id = p.task_id
+            LEFT JOIN units u ON u.batch_id = p.batch_id AND u.task_id = p.task_id
+            UNION ALL
+            SELECT _row_number, _line_number, _row_hash, assignment_id, worker_id, source, channel, hit_id,
+                   0, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, false,
+                   CASE WHEN assignment_id IS NULL THEN 'row has no AssignmentId'
+                        WHEN _task_answers_invalid THEN 'Answer.taskAnswers is not valid JSON'
+                        ELSE 'no paragon answer fields (task_id_k / instruction_k): not a paragon HIT' END
+            FROM ingest_rows
+            WHERE assignment_id IS NULL OR _task_answers_invalid OR len(_pairs) = 0"""
+    )

@@ -1,0 +1,479 @@
+"""Readers of collected results: MTurk batch-results CSV, QuestionFormAnswers XML, API JSON dumps.
+
+Every reader *stages* one file into the temporary DuckDB table ``ingest_stage``: one row per
+source row in file order, every column as text under its original name, plus
+
+* ``_raw``: JSON object of every field as read, the lossless copy that goes to
+  ``ingest_raw_rows`` (for JSON dumps the assignment object itself);
+* ``_line``: the file line where the row starts, when the reader knows it (XML, JSON), else NULL;
+* ``_nl``: newlines inside the row's quoted fields (CSV), from which the loader numbers lines.
+
+Column names follow the batch-results CSV whatever the format (``AssignmentId``, ``WorkerId``,
+``HITId``, ``AssignmentStatus``, ``SubmitTime``, ``Answer.<field>`` ...), so the loader has one
+code path. CSVs are parsed by DuckDB's ``read_csv`` (no Python loop over rows); the error path
+re-reads a failing file with Python's ``csv`` module only to say exactly where it breaks.
+
+Malformed input raises :class:`IngestError` naming the file, the line and the column.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import re
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterable
+
+import duckdb
+
+__all__ = [
+    "IngestError",
+    "StagedFile",
+    "REQUIRED_COLUMNS",
+    "stage_file",
+    "detect_format",
+    "parse_question_form_answers",
+]
+
+REQUIRED_COLUMNS = ("HITId", "AssignmentId", "WorkerId")
+STAGE = "ingest_stage"
+QFA_NS = "http://mechanicalturk.amazonaws.com/AWSMechanicalTurkDataSchemas/2005-10-01/QuestionFormAnswers.xsd"
+
+# Fields of an MTurk API Assignment object (list_assignments_for_hit / GetAssignment), in order.
+API_FIELDS = (
+    "AssignmentId",
+    "WorkerId",
+    "HITId",
+    "AssignmentStatus",
+    "AutoApprovalTime",
+    "AcceptTime",
+    "SubmitTime",
+    "ApprovalTime",
+    "RejectionTime",
+    "Deadline",
+    "RequesterFeedback",
+)
+
+
+class IngestError(ValueError):
+    """A file that cannot be ingested as a whole; the database is left unchanged.
+
+    ``str()`` reads ``FILE: line L, column C: message``.
+    """
+
+    def __init__(self, file: str, line: int | None, column: int | str | None, message: str) -> None:
+        self.file, self.line, self.column, self.message = file, line, column, message
+        where = ", ".join(
+            part for part in (f"line {line}" if line else "", f"column {column}" if column else "") if part
+        )
+        super().__init__(f"{file}: {where}: {message}" if where else f"{file}: {message}")
+
+
+@dataclass
+class StagedFile:
+    """One file staged in ``ingest_stage``."""
+
+    path: Path
+    sha256: str
+    format: str  # results_csv | question_form_answers_xml | assignments_json
+    columns: list[str]  # staged column names (original names; the header for a CSV)
+    n_rows: int
+    header_lines: int = 1  # lines before the first data row (CSV)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+
+def detect_format(path: Path, head: bytes) -> str:
+    """The reader for a file: by extension, else by its first non-blank byte."""
+    suffix = path.suffix.lower()
+    if suffix in (".csv", ".tsv", ".txt"):
+        return "results_csv"
+    if suffix == ".xml":
+        return "question_form_answers_xml"
+    if suffix in (".json", ".jsonl"):
+        return "assignments_json"
+    first = head.lstrip(b"\xef\xbb\xbf \t\r\n")[:1]
+    return {b"<": "question_form_answers_xml", b"{": "assignments_json", b"[": "assignments_json"}.get(
+        first, "results_csv"
+    )
+
+
+def stage_file(con: duckdb.DuckDBPyConnection, path: Path) -> StagedFile:
+    """Read ``path`` into the temporary table ``ingest_stage`` (replacing it)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise IngestError(str(path), None, None, f"cannot read: {error.strerror or error}") from error
+    sha = hashlib.sha256(data).hexdigest()
+    fmt = detect_format(path, data[:64])
+    if fmt == "results_csv":
+        columns, n_rows, header_lines, notes = _stage_csv(con, path, data)
+    else:
+        rows = _xml_rows(path, data) if fmt == "question_form_answers_xml" else _json_rows(path, data)
+        columns, n_rows = _stage_python_rows(con, rows)
+        header_lines, notes = 0, []
+    return StagedFile(
+        path=path, sha256=sha, format=fmt, columns=columns, n_rows=n_rows, header_lines=header_lines, notes=notes
+    )
+
+
+# --- text position helpers --------------------------------------------------------------------
+
+
+def _position(data: bytes, offset: int) -> tuple[int, int]:
+    """(line, column), both 1-based, of byte ``offset``; the column counts characters."""
+    line_start = data.rfind(b"\n", 0, offset) + 1
+    line = data.count(b"\n", 0, offset) + 1
+    column = len(data[line_start:offset].decode("utf-8", errors="replace")) + 1
+    return line, column
+
+
+def _decode(path: Path, data: bytes) -> str:
+    """UTF-8 text (a BOM dropped) or an IngestError at the first invalid byte."""
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        line, column = _position(data, error.start)
+        hint = ""
+        if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
+            hint = " (the file looks like UTF-16: save it as UTF-8)"
+        raise IngestError(
+            str(path),
+            line,
+            column,
+            f"not UTF-8: byte 0x{data[error.start]:02x} cannot be decoded{hint}",
+        ) from error
+
+
+# --- CSV --------------------------------------------------------------------------------------
+
+
+def _header(path: Path, data: bytes) -> list[str]:
+    """The header row, parsed by Python's csv module from the start of the file."""
+    end = data.find(b"\n")
+    first = data if end < 0 else data[: end + 1]
+    # A header with a quoted newline is not MTurk's: read up to 64 KiB so one still parses.
+    text = _decode(path, first if first.count(b'"') % 2 == 0 else data[: 1 << 16])
+    try:
+        header = next(csv.reader(io.StringIO(text, newline=""), strict=True), [])
+    except csv.Error as error:
+        raise IngestError(str(path), 1, None, f"header: {error}") from error
+    if not header or all(not h.strip() for h in header):
+        raise IngestError(str(path), 1, None, "empty file: no header row")
+    return header
+
+
+def _unique_names(header: list[str]) -> tuple[list[str], list[str]]:
+    """Column names DuckDB can hold (it ignores case): repeats get a ``#2`` suffix."""
+    seen: dict[str, int] = {}
+    names, notes = [], []
+    for index, name in enumerate(header, start=1):
+        name = name or f"column{index}"
+        key = name.lower()
+        if key in seen:
+            seen[key] += 1
+            renamed = f"{name}#{seen[key]}"
+            notes.append(f"column {index} {name!r} repeats an earlier column; stored as {renamed!r}")
+            name = renamed
+        else:
+            seen[key] = 1
+        names.append(name)
+    return names, notes
+
+
+def _sql_str(text: str) -> str:
+    return "'" + text.replace("'", "''") + "'"
+
+
+def _ident(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+def _diagnose_csv(path: Path, data: bytes, n_columns: int) -> IngestError | None:
+    """Where a CSV breaks, by Python's strict csv reader: encoding, quoting, field counts."""
+    text = _decode(path, data)
+    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    start = 1
+    try:
+        for record in reader:
+            if reader.line_num == 1:
+                start = 2
+                continue
+            if len(record) > n_columns:
+                return IngestError(
+                    str(path),
+                    start,
+                    n_columns + 1,
+                    f"row has {len(record)} fields but the header has {n_columns} columns",
+                )
+            start = reader.line_num + 1
+    except csv.Error as error:
+        message = str(error)
+        if "unexpected end of data" in message or "EOF" in message:
+            message = "a quoted field is never closed (broken quoting)"
+        line = start
+        # The column: fields parsed before the break on the record's first line.
+        lines = text.splitlines()
+        column: int | None = None
+        if 0 < line <= len(lines):
+            try:
+                column = len(next(csv.reader([lines[line - 1]]))) or None
+            except (csv.Error, StopIteration):
+                column = None
+        return IngestError(str(path), line, column, message)
+    return None
+
+
+def _stage_csv(con: duckdb.DuckDBPyConnection, path: Path, data: bytes) -> tuple[list[str], int, int, list[str]]:
+    header = _header(path, data)
+    names, notes = _unique_names(header)
+    missing = [c for c in REQUIRED_COLUMNS if c not in header]
+    if missing:
+        raise IngestError(
+            str(path),
+            1,
+            None,
+            f"missing required column(s) {', '.join(missing)}; is this an MTurk batch-results file? "
+            f"(header has {len(header)} columns: {', '.join(header[:6])}{', ...' if len(header) > 6 else ''})",
+        )
+    columns = "{" + ", ".join(f"{_sql_str(n)}: 'VARCHAR'" for n in names) + "}"
+    source = (
+        f"read_csv({_sql_str(str(path))}, auto_detect=false, header=true, columns={columns}, delim=',', "
+        "quote='\"', escape='\"', strict_mode=true, allow_quoted_nulls=false, encoding='utf-8'"
+    )
+    # One pass: the raw JSON object (header names, file order) beside every column, and the
+    # newlines inside each row's fields (for line numbers, only when the file has any).
+    raw = "json_object(" + ", ".join(f"{_sql_str(h)}, {_ident(n)}" for h, n in zip(header, names)) + ")"
+    n_newlines = data.count(b"\n")
+    header_lines = 1 + sum(h.count("\n") for h in header)
+    simple = n_newlines - (1 if data.endswith(b"\n") else 0) - (header_lines - 1) <= 0
+    if simple:
+        newlines = "0"
+    else:
+        newlines = " + ".join(
+            f"coalesce(length({_ident(n)}) - length(replace({_ident(n)}, chr(10), '')), 0)" for n in names
+        )
+    select = (
+        f"SELECT CAST({raw} AS VARCHAR) AS _raw, CAST(NULL AS INTEGER) AS _line, CAST({newlines} AS INTEGER) AS _nl, *"
+    )
+    con.execute(f"DROP TABLE IF EXISTS {STAGE}")
+    padded = False
+    try:
+        con.execute(f"CREATE TEMP TABLE {STAGE} AS {select} FROM {source})")
+    except duckdb.Error as error:
+        text = str(error)
+        short = re.search(r"Expected Number of Columns: (\d+) Found: (\d+)", text)
+        if not (short and int(short.group(2)) < int(short.group(1))):
+            raise _diagnose_csv(path, data, len(names)) or _duckdb_error(path, error) from error
+        # Real Requester-UI exports leave the trailing Approve/Reject fields out of data rows.
+        # DuckDB pads those only in its serial reader, and there an unterminated quote at the end
+        # pads silently too: so the Python reader checks the file's structure first.
+        problem = _diagnose_csv(path, data, len(names))
+        if problem:
+            raise problem from error
+        padded = True
+        try:
+            con.execute(f"CREATE TEMP TABLE {STAGE} AS {select} FROM {source}, null_padding=true, parallel=false)")
+        except duckdb.Error as second:
+            raise _duckdb_error(path, second) from second
+    if padded:
+        notes.append("rows are shorter than the header (trailing fields left out): read as empty")
+    n_rows = con.execute(f"SELECT count(*) FROM {STAGE}").fetchone()[0]
+    return names, n_rows, header_lines, notes
+
+
+def _duckdb_error(path: Path, error: duckdb.Error) -> IngestError:
+    text = str(error)
+    match = re.search(r"Line: (\d+)", text)
+    reason = next((ln.strip() for ln in text.splitlines()[1:] if ln.strip() and "Original Line" not in ln), text)
+    return IngestError(str(path), int(match.group(1)) if match else None, None, reason)
+
+
+# --- Python-built rows (XML, JSON) -----------------------------------------------------------
+
+
+def _stage_python_rows(
+    con: duckdb.DuckDBPyConnection, rows: list[tuple[int, dict[str, str | None], str]]
+) -> tuple[list[str], int]:
+    """Stage (line, fields, raw JSON) rows; columns are the union of field names in first-seen order."""
+    import pyarrow as pa
+
+    names: dict[str, str] = {}
+    for _, fields, _ in rows:
+        for name in fields:
+            names.setdefault(name.lower(), name)
+    columns = list(names.values())
+    for required in REQUIRED_COLUMNS:
+        if required.lower() not in names:
+            columns.append(required)
+    table = pa.table(
+        {
+            "_raw": pa.array([raw for _, _, raw in rows], pa.string()),
+            "_line": pa.array([line for line, _, _ in rows], pa.int32()),
+            "_nl": pa.array([0] * len(rows), pa.int32()),
+            **{c: pa.array([fields.get(c) for _, fields, _ in rows], pa.string()) for c in columns},
+        }
+    )
+    con.execute(f"DROP TABLE IF EXISTS {STAGE}")
+    con.register("ingest_stage_arrow", table)
+    try:
+        con.execute(f"CREATE TEMP TABLE {STAGE} AS SELECT * FROM ingest_stage_arrow")
+    finally:
+        con.unregister("ingest_stage_arrow")
+    return columns, len(rows)
+
+
+def _local(tag: str) -> str:
+    return tag.rsplit("}", 1)[-1]
+
+
+def parse_question_form_answers(xml_text: str, where: str = "answer") -> dict[str, str]:
+    """``Answer.<QuestionIdentifier>`` -> value of a QuestionFormAnswers document.
+
+    FreeText as is; SelectionIdentifier values joined by ``|``; OtherSelectionText and
+    UploadedFileKey under their own names.
+    """
+    try:
+        root = ET.fromstring(xml_text.lstrip("\ufeff"))
+    except ET.ParseError as error:
+        line, column = error.position
+        raise IngestError(where, line, column + 1, f"QuestionFormAnswers XML: {error}") from error
+    return _answers_of(root)
+
+
+def _answers_of(root: ET.Element) -> dict[str, str]:
+    answers: dict[str, str] = {}
+    for answer in root.iter():
+        if _local(answer.tag) != "Answer":
+            continue
+        children = {_local(c.tag): c for c in answer}
+        ident = children.get("QuestionIdentifier")
+        if ident is None or not (ident.text or "").strip():
+            continue
+        name = f"Answer.{ident.text.strip()}"
+        if "FreeText" in children:
+            answers[name] = children["FreeText"].text or ""
+        selections = [c.text or "" for c in answer if _local(c.tag) == "SelectionIdentifier"]
+        if selections:
+            answers[name] = "|".join(selections)
+        if "OtherSelectionText" in children:
+            answers[f"{name}.other"] = children["OtherSelectionText"].text or ""
+        if "UploadedFileKey" in children:
+            answers[name] = children["UploadedFileKey"].text or ""
+    return answers
+
+
+def _line_of(data_text: str, needle: str | None, default: int) -> int:
+    if not needle:
+        return default
+    at = data_text.find(needle)
+    return data_text.count("\n", 0, at) + 1 if at >= 0 else default
+
+
+def _xml_rows(path: Path, data: bytes) -> list[tuple[int, dict[str, str | None], str]]:
+    """Rows of an XML file: ``<Assignment>`` elements (API responses), else one bare QuestionFormAnswers.
+
+    A bare QuestionFormAnswers document carries no ids: its AssignmentId is the file name's stem.
+    """
+    text = _decode(path, data)
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as error:
+        line, column = error.position
+        raise IngestError(str(path), line, column + 1, f"malformed XML: {error}") from error
+    rows: list[tuple[int, dict[str, str | None], str]] = []
+    assignments = [el for el in root.iter() if _local(el.tag) == "Assignment"]
+    if assignments:
+        for element in assignments:
+            fields: dict[str, str | None] = {}
+            raw: dict[str, Any] = {}
+            for child in element:
+                name = _local(child.tag)
+                value = child.text or ""
+                raw[name] = value
+                if name == "Answer":
+                    fields.update(parse_question_form_answers(value, f"{path} (Answer of an Assignment)"))
+                else:
+                    fields[name] = value
+            rows.append((_line_of(text, fields.get("AssignmentId"), 1), fields, json.dumps(raw, ensure_ascii=False)))
+    elif _local(root.tag) == "QuestionFormAnswers":
+        fields = {"AssignmentId": path.stem, **_answers_of(root)}
+        fields.setdefault("HITId", fields.get("Answer.hit_id"))
+        fields.setdefault("WorkerId", fields.get("Answer.worker_id"))
+        raw_doc = {"AssignmentId": path.stem, "QuestionFormAnswers": text}
+        rows.append((1, fields, json.dumps(raw_doc, ensure_ascii=False)))
+    else:
+        raise IngestError(
+            str(path), 1, 1, f"XML root <{_local(root.tag)}>: expected QuestionFormAnswers or Assignment elements"
+        )
+    return rows
+
+
+def _api_time(value: Any) -> str | None:
+    """An API time (ISO text, datetime text or epoch seconds) as text the loader parses."""
+    if value is None:
+        return None
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return datetime.fromtimestamp(float(value), tz=timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+    return str(value)
+
+
+def _iter_assignments(document: Any) -> Iterable[dict[str, Any]]:
+    if isinstance(document, list):
+        for item in document:
+            yield from _iter_assignments(item)
+    elif isinstance(document, dict):
+        if "Assignments" in document and isinstance(document["Assignments"], list):
+            yield from document["Assignments"]
+        elif "Assignment" in document and isinstance(document["Assignment"], dict):
+            yield document["Assignment"]
+        elif "AssignmentId" in document:
+            yield document
+
+
+def _json_rows(path: Path, data: bytes) -> list[tuple[int, dict[str, str | None], str]]:
+    """Rows of a ``list_assignments_for_hit`` dump: one response, a list of pages or of assignments, or JSONL."""
+    text = _decode(path, data)
+    try:
+        documents = [json.loads(text)]
+    except json.JSONDecodeError as error:
+        lines = [ln for ln in text.splitlines() if ln.strip()]
+        if len(lines) > 1 and error.msg == "Extra data":
+            documents = []
+            for number, line in enumerate(text.splitlines(), start=1):
+                if not line.strip():
+                    continue
+                try:
+                    documents.append(json.loads(line))
+                except json.JSONDecodeError as inner:
+                    raise IngestError(str(path), number, inner.colno, f"malformed JSON: {inner.msg}") from inner
+        else:
+            raise IngestError(str(path), error.lineno, error.colno, f"malformed JSON: {error.msg}") from error
+    rows: list[tuple[int, dict[str, str | None], str]] = []
+    for assignment in _iter_assignments(documents):
+        fields: dict[str, str | None] = {}
+        for key, value in assignment.items():
+            if key == "Answer" and isinstance(value, str):
+                fields.update(
+                    parse_question_form_answers(value, f"{path} (Answer of {assignment.get('AssignmentId')})")
+                )
+            elif key.endswith("Time") or key == "Deadline":
+                fields[key] = _api_time(value)
+            elif isinstance(value, (dict, list)):
+                fields[key] = json.dumps(value, ensure_ascii=False)
+            else:
+                fields[key] = None if value is None else str(value)
+        line = _line_of(text, assignment.get("AssignmentId"), 1)
+        rows.append((line, fields, json.dumps(assignment, ensure_ascii=False, default=str)))
+    if not rows:
+        raise IngestError(str(path), 1, 1, "no assignments found (expected list_assignments_for_hit output)")
+    return rows

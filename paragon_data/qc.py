@@ -1,0 +1,786 @@
+"""Quality control of collected instructions: named rules, worker statistics, decisions.
+
+``run_qc`` evaluates every rule of ``[qc]`` (``QCConfig``) on every answer in one pass of SQL
+over the workspace (no Python loop over answers), then
+
+1. **flags** (``qc_flags``): one row per (answer, failed rule) with the rule's action (``reject``
+   or ``review``) and a reason a person can read;
+2. **worker statistics** (``qc_workers``): answers, failure rate (share of answers failing a
+   reject rule), median seconds per pair, gold agreement; a worker is *flagged* for a high failure
+   rate, low gold agreement or implausibly fast work, and every answer of a flagged worker goes
+   to review at least;
+3. **decisions** per answer (``qc_answer_decisions``) and per assignment (``qc_decisions``): an
+   answer is rejected by any reject-level failure, sent to review by a review-level one or a
+   flagged worker, approved otherwise. An assignment is rejected when at least
+   ``assignment_reject_share`` of its answers are (every answer of a rejected assignment is
+   rejected too), reviewed when any answer is not approved, a pair was quarantined or nothing
+   could be mapped, approved otherwise. A person's decision in ``qc_overrides`` wins.
+
+Each run is recorded in ``qc_runs`` (with its config) and its assignment decisions in
+``qc_decision_history``; re-running after a config change replaces the current tables.
+
+Rules (``paragon_data.config.QC_RULES``; thresholds in ``QCConfig``):
+
+``empty``           no letters or digits (or a placeholder such as ``{}``, ``n/a``)
+``too_short``       fewer than ``min_words`` words
+``too_long``        more than ``max_words`` words
+``not_english``     a cheap heuristic: under ``min_ascii_letter_share`` of the letters are a-z,
+                    or under ``min_common_word_share`` of the words are in ``ENGLISH_WORDS``
+                    (function words, placement verbs and relations, the catalog's kinds and
+                    colours); gibberish, other scripts and other languages fail it
+``missing_target``  names the moved object by none of its kind, the kind's synonyms (and their
+                    words and plurals) or its colour and the colour's synonyms
+                    (``paragon_data.catalog``), allowing one typo in words of 4+ letters
+``mentions_unseen`` uses a word for what the robot cannot see (``unseen_words``: "before",
+                    "after", "image", "picture" ...)
+``duplicate``       the same normalised text (lower case, punctuation and spaces folded) as an
+                    earlier answer for a task it cannot also describe (another target kind or
+                    colour, or other relations), or, with at least
+                    ``duplicate_same_task_min_words`` words, by another worker for the same task
+``near_duplicate``  word-set Jaccard >= ``near_duplicate_jaccard`` with an earlier answer by
+                    another worker for the same task (copy-paste between workers)
+``copy_of_example`` the HIT's worked example (or one of its bad examples, batch.json "example")
+                    again: word-set Jaccard >= ``copy_example_jaccard``
+``too_fast``        ``seconds_k`` (or WorkTimeInSeconds / pairs) under ``min_seconds_per_pair``
+``failed_gold``     a gold unit whose answer does not name the target (as ``missing_target``)
+                    and a word of its relation's family (``RELATION_WORDS``, one typo allowed)
+
+"Earlier" is by SubmitTime, then answer id: the first writer of a text is never the copier.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import duckdb
+
+from paragon_data.catalog import KINDS, PALETTE
+from paragon_data.config import QCConfig, as_dict
+from paragon_data.instructions import plural
+from paragon_data.workspace import Workspace
+
+__all__ = ["QCResult", "run_qc", "ENGLISH_WORDS", "RELATION_WORDS", "target_terms", "batch_examples", "normalise"]
+
+# Words of a kind's synonyms that do not name the object on their own ("coffee" of "coffee mug").
+_MODIFIERS = frozenset({"coffee", "rubber", "dinner", "traffic", "piece", "plush"})
+
+# Relation families for gold units: every group must be matched by one of its words. People
+# describe the image, so "above" (farther up the picture) means behind and "below" in front.
+_FRONT = ("front", "nearer", "closer", "toward", "towards", "forward", "foreground", "below", "under")
+_BEHIND = ("behind", "back", "far", "farther", "further", "beyond", "past", "rear", "background", "above")
+RELATION_WORDS: dict[str, tuple[tuple[str, ...], ...]] = {
+    "left": (("left",),),
+    "right": (("right",),),
+    "front": (_FRONT,),
+    "behind": (_BEHIND,),
+    "front-left": (_FRONT, ("left",)),
+    "front-right": (_FRONT, ("right",)),
+    "behind-left": (_BEHIND, ("left",)),
+    "behind-right": (_BEHIND, ("right",)),
+    "near": (("near", "next", "beside", "close", "by", "nearby", "adjacent", "alongside", "touching", "against"),),
+    "between": (("between", "middle", "among", "amid", "center", "centre"),),
+}
+
+_FUNCTION_WORDS = """
+a an the this that these those it its it's them they one ones some any each other another all both either
+to of in on at by for from with into onto over under near next behind front left right back side between
+and or but so then than as if is are be been being was were will would can could should must may might do
+does did done not no yes there here where which who what when how please just also very more most less
+up down out off away around across along toward towards beside besides above below middle center centre
+put place move set position pick grab take bring slide push drop leave make keep go get lift
+i you we my your our me us he she his her him
+""".split()
+_PLACEMENT_WORDS = """
+table top end ends edge corner space spot area closer nearer farther further far close slightly little bit
+between among directly right-hand left-hand object objects item items thing things small big large medium
+tall short round square long tiny huge other first second third last same two three four
+""".split()
+
+
+def _catalog_words() -> set[str]:
+    words: set[str] = set()
+    for info in KINDS.values():
+        for phrase in (info.kind, info.plural, *info.synonyms):
+            words.update(phrase.lower().split())
+            words.update(plural(phrase).lower().split())
+    for colour in PALETTE:
+        words.add(colour.name)
+        words.update(colour.synonyms)
+    return words
+
+
+#: The word list of ``not_english``: function words, placement words, the catalog's kinds and colours.
+ENGLISH_WORDS: frozenset[str] = frozenset(_FUNCTION_WORDS) | frozenset(_PLACEMENT_WORDS) | frozenset(_catalog_words())
+
+
+def normalise(text: str) -> str:
+    """What duplicate checks compare (the SQL ``_norm`` below does the same): lower case,
+    runs of anything but letters and digits folded into one space."""
+    import re
+
+    return " ".join(re.sub(r"[^\w]|_", " ", text.lower()).split())
+
+
+def target_terms(kind: str, colour: str) -> list[str]:
+    """Single words that name an object of ``kind`` and ``colour`` (see ``missing_target``)."""
+    terms: set[str] = set()
+    info = KINDS.get(kind)
+    phrases = [kind, *(info.synonyms if info else ())]
+    for phrase in phrases:
+        for form in (phrase, plural(phrase)):
+            terms.update(w for w in form.lower().split() if w not in _MODIFIERS)
+    for c in PALETTE:
+        if c.name == colour:
+            terms.add(c.name)
+            terms.update(s.lower() for s in c.synonyms)
+    terms.add(colour.lower())
+    return sorted(terms)
+
+
+def batch_examples(con: duckdb.DuckDBPyConnection, workspace: Workspace) -> list[tuple[str, str]]:
+    """(batch_id, text) of every batch's worked example and bad examples.
+
+    Read from the batch folder's ``batch.json`` ("example": {"text", "bad": [{"text"}]}); a batch
+    whose manifest is gone falls back to ``paragon_data.hits.EXAMPLE``, the example every HIT shows.
+    """
+    if not _exists(con, "hit_batches"):
+        return []
+    out: list[tuple[str, str]] = []
+    fallback: dict[str, Any] | None = None
+    for batch_id, folder, settings in con.execute("SELECT batch_id, folder, settings FROM hit_batches").fetchall():
+        example = None
+        try:
+            example = json.loads(settings or "{}").get("example")
+        except (TypeError, ValueError):
+            example = None
+        if example is None and folder:
+            path = Path(folder) if Path(folder).is_absolute() else workspace.root / folder
+            try:
+                example = json.loads((path / "batch.json").read_text(encoding="utf-8")).get("example")
+            except (OSError, ValueError):
+                example = None
+        if example is None:
+            if fallback is None:
+                try:
+                    from paragon_data.hits import EXAMPLE
+
+                    fallback = EXAMPLE
+                except ImportError:
+                    fallback = {}
+            example = fallback
+        texts = [example.get("text")] if isinstance(example, dict) else [example]
+        if isinstance(example, dict):
+            texts += [b.get("text") if isinstance(b, dict) else b for b in example.get("bad", [])]
+        out += [(batch_id, t) for t in texts if isinstance(t, str) and t.strip()]
+    return out
+
+
+@dataclass
+class QCResult:
+    """What one QC run decided."""
+
+    run_id: int
+    n_answers: int
+    n_assignments: int
+    n_approve: int
+    n_reject: int
+    n_review: int
+    n_workers_flagged: int
+    seconds: float
+    flags: dict[str, int]  # failures per rule
+    model_checkpoint: str | None = None
+
+
+def _exists(con: duckdb.DuckDBPyConnection, name: str) -> bool:
+    return bool(
+        con.execute(
+            "SELECT count(*) FROM information_schema.tables WHERE table_name = ? AND table_schema = 'main'", [name]
+        ).fetchone()[0]
+    )
+
+
+def _list(values: list[str] | tuple[str, ...]) -> str:
+    return "[" + ", ".join("'" + v.replace("'", "''") + "'" for v in values) + "]::VARCHAR[]"
+
+
+def _words_table(con: duckdb.DuckDBPyConnection, name: str, rows: list[tuple], columns: str) -> None:
+    con.execute(f"CREATE OR REPLACE TEMP TABLE {name} ({columns})")
+    if rows:
+        con.executemany(f"INSERT INTO {name} VALUES ({', '.join('?' for _ in rows[0])})", rows)
+
+
+# Model execution check: (workspace, checkpoint, answers [(answer_id, task_id, text)]) -> {answer_id: success}
+ModelCheck = Callable[[Workspace, str, list[tuple[str, str, str]]], dict[str, float]]
+
+
+def run_qc(
+    workspace: Workspace,
+    config: QCConfig,
+    model_checkpoint: str | None = None,
+    model_check: ModelCheck | None = None,
+) -> QCResult:
+    """Run every rule, the worker statistics and the decisions; replace the current QC tables."""
+    started = time.perf_counter()
+    now = datetime.now(timezone.utc).replace(tzinfo=None)
+    rules = config.active_rules
+    with workspace.connect() as con:
+        examples = batch_examples(con, workspace)
+        targets = con.execute(
+            "SELECT DISTINCT o.kind, o.colour FROM tasks t JOIN objects o ON o.scene_id = t.scene_id "
+            "AND o.obj_index = t.target_index"
+        ).fetchall()
+        model_scores: dict[str, float] = {}
+        if model_checkpoint is not None and model_check is not None:
+            pending = con.execute(
+                "SELECT answer_id, task_id, coalesce(text, '') FROM answers ORDER BY answer_id"
+            ).fetchall()
+            model_scores = model_check(workspace, model_checkpoint, pending)
+        try:
+            # The rules work on temporary tables only; the transaction covers what is stored.
+            _prepare(con, config, examples, targets)
+            _evaluate(con, config)
+            con.execute("BEGIN TRANSACTION")
+            run_id = con.execute("SELECT coalesce(max(run_id), 0) + 1 FROM qc_runs").fetchone()[0]
+            flags = _flags(con, config, rules, run_id)
+            if model_checkpoint is not None:
+                flags["model_check"] = _store_model_checks(con, run_id, model_checkpoint, model_scores)
+            _workers(con, config, run_id)
+            result = _decide(con, config, run_id, now)
+            seconds = time.perf_counter() - started
+            con.execute(
+                "INSERT INTO qc_runs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [
+                    run_id,
+                    now,
+                    seconds,
+                    json.dumps(as_dict(config)),
+                    model_checkpoint,
+                    result["n_answers"],
+                    result["n_assignments"],
+                    result["approve"],
+                    result["reject"],
+                    result["review"],
+                    result["flagged"],
+                ],
+            )
+            con.execute("COMMIT")
+        except BaseException:
+            try:
+                con.execute("ROLLBACK")
+            except duckdb.Error:  # the failure came before the transaction began
+                pass
+            raise
+        finally:
+            for table in (
+                "qc_terms", "qc_examples", "qc_eval", "qc_rel_words", "qc_tokens", "qc_common", "qc_unseen",
+                "qc_example_words", "qc_words", "qc_word_n",
+            ):  # fmt: skip
+                con.execute(f"DROP TABLE IF EXISTS temp.{table}")
+    return QCResult(
+        run_id=run_id,
+        n_answers=result["n_answers"],
+        n_assignments=result["n_assignments"],
+        n_approve=result["approve"],
+        n_reject=result["reject"],
+        n_review=result["review"],
+        n_workers_flagged=result["flagged"],
+        seconds=round(time.perf_counter() - started, 3),
+        flags=flags,
+        model_checkpoint=model_checkpoint,
+    )
+
+
+def _prepare(con: duckdb.DuckDBPyConnection, config: QCConfig, examples: list, targets: list) -> None:
+    """Small word tables the rules join against."""
+    _words_table(
+        con,
+        "qc_terms",
+        [(kind, colour, term) for kind, colour in targets for term in target_terms(kind, colour)],
+        "kind VARCHAR, colour VARCHAR, term VARCHAR",
+    )
+    _words_table(con, "qc_examples", [(b, normalise(t)) for b, t in examples], "batch_id VARCHAR, norm VARCHAR")
+    _words_table(
+        con,
+        "qc_example_words",
+        sorted({(b, i, w) for i, (b, t) in enumerate(examples) for w in normalise(t).split()}),
+        "batch_id VARCHAR, example INTEGER, token VARCHAR",
+    )
+    _words_table(
+        con,
+        "qc_rel_words",
+        [(rel, g, w) for rel, groups in RELATION_WORDS.items() for g, words in enumerate(groups) for w in words],
+        "relation VARCHAR, grp INTEGER, word VARCHAR",
+    )
+    _words_table(con, "qc_common", [(w,) for w in sorted(ENGLISH_WORDS)], "word VARCHAR")
+    _words_table(con, "qc_unseen", [(w.lower(),) for w in config.unseen_words], "word VARCHAR")
+
+
+def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
+    """``qc_eval``: one row per answer with what every rule needs and whether it fails."""
+    con.execute(
+        """CREATE TEMP TABLE qc_tokens AS
+           SELECT answer_id, unnest(string_split(_norm, ' ')) AS token
+           FROM (SELECT answer_id,
+                        trim(regexp_replace(lower(coalesce(text, '')), '[^\\p{L}\\p{N}]+', ' ', 'g')) AS _norm
+                 FROM answers)
+           WHERE _norm <> ''"""
+    )
+    placeholder = _list(["{}", "n/a", "na", "none", "null", "nil", "-", "."])
+    con.execute(
+        f"""CREATE TEMP TABLE qc_eval AS
+        WITH a AS (
+            SELECT an.answer_id, an.assignment_id, an.position, an.task_id, an.batch_id, an.worker_id, an.gold,
+                   an.source, coalesce(an.text, '') AS text,
+                   trim(regexp_replace(lower(coalesce(an.text, '')), '[^\\p{{L}}\\p{{N}}]+', ' ', 'g')) AS norm,
+                   coalesce(an.seconds, s.work_time_seconds / nullif(s.n_pairs, 0)) AS seconds,
+                   an.seconds IS NULL AS seconds_estimated,
+                   coalesce(s.submit_time, TIMESTAMP '1970-01-01') AS submit_time,
+                   o.kind, o.colour, t.relation_1 AS relation,
+                   coalesce(o.kind, '') || '|' || coalesce(o.colour, '') || '|' || coalesce(t.signature, an.task_id)
+                       AS task_sig
+            FROM answers an
+            LEFT JOIN assignments s USING (assignment_id)
+            LEFT JOIN tasks t USING (task_id)
+            LEFT JOIN objects o ON o.scene_id = t.scene_id AND o.obj_index = t.target_index
+        ), tok AS (
+            SELECT k.answer_id, count(*) AS n_words,
+                   count(*) FILTER (WHERE c.word IS NOT NULL) AS n_common,
+                   list(DISTINCT u.word) FILTER (WHERE u.word IS NOT NULL) AS unseen,
+                   count(*) FILTER (WHERE tt.term IS NOT NULL) AS n_target
+            FROM qc_tokens k
+            JOIN a USING (answer_id)
+            LEFT JOIN qc_common c ON c.word = k.token
+            LEFT JOIN qc_unseen u ON u.word = k.token
+            LEFT JOIN qc_terms tt ON tt.kind = a.kind AND tt.colour = a.colour AND tt.term = k.token
+            GROUP BY 1
+        ), rel AS (
+            -- words of 4+ letters may carry one typo ("nest to", "rigth")
+            SELECT answer_id, bool_and(hit) AS relation_ok FROM (
+                SELECT a.answer_id, w.grp, bool_or(k.token IS NOT NULL) AS hit
+                FROM a JOIN qc_rel_words w ON w.relation = a.relation
+                LEFT JOIN qc_tokens k ON k.answer_id = a.answer_id
+                     AND (k.token = w.word OR (length(w.word) >= 4 AND length(k.token) >= 4
+                                               AND damerau_levenshtein(k.token, w.word) <= 1))
+                WHERE a.gold
+                GROUP BY 1, 2)
+            GROUP BY 1
+        ), b AS (
+            SELECT a.*, coalesce(tok.n_words, 0) AS n_words, coalesce(tok.n_common, 0) AS n_common,
+                   coalesce(tok.unseen, []) AS unseen, coalesce(tok.n_target, 0) > 0 AS names_target,
+                   coalesce(rel.relation_ok, false) AS relation_ok,
+                   length(regexp_replace(text, '[^\\p{{L}}]', '', 'g')) AS n_letters,
+                   length(regexp_replace(text, '[^A-Za-z]', '', 'g')) AS n_ascii_letters
+            FROM a LEFT JOIN tok USING (answer_id) LEFT JOIN rel USING (answer_id)
+        ), d AS (
+            SELECT b.*,
+                   -- duplicates: is there an earlier answer with the same text for a task it cannot
+                   -- also describe (another target or relations) ...
+                   min(task_sig) OVER w_text AS prev_min_task, max(task_sig) OVER w_text AS prev_max_task,
+                   -- ... or by another worker for the same task?
+                   min(worker_id) OVER w_task AS prev_min_worker, max(worker_id) OVER w_task AS prev_max_worker
+            FROM b
+            WINDOW w_text AS (PARTITION BY norm ORDER BY submit_time, answer_id
+                              ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING),
+                   w_task AS (PARTITION BY norm, task_id ORDER BY submit_time, answer_id
+                              ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING)
+        )
+        SELECT d.*,
+               norm = '' OR lower(trim(text)) IN (SELECT unnest({placeholder})) AS f_empty,
+               norm <> '' AND n_words < {config.min_words} AS f_too_short,
+               n_words > {config.max_words} AS f_too_long,
+               norm <> '' AND (n_letters = 0
+                   OR n_ascii_letters < {config.min_ascii_letter_share} * n_letters
+                   OR n_common < {config.min_common_word_share} * n_words) AS f_not_english,
+               norm <> '' AND NOT names_target AS f_missing_target,
+               len(unseen) > 0 AS f_mentions_unseen,
+               n_words >= {config.duplicate_min_words} AND (
+                   (prev_min_task IS NOT NULL AND (prev_min_task <> task_sig OR prev_max_task <> task_sig))
+                   OR (n_words >= {config.duplicate_same_task_min_words} AND prev_min_worker IS NOT NULL
+                       AND (prev_min_worker <> worker_id OR prev_max_worker <> worker_id))) AS f_duplicate,
+               seconds IS NOT NULL AND seconds < {config.min_seconds_per_pair} AS f_too_fast,
+               gold AND norm <> '' AND NOT (names_target AND relation_ok) AS f_failed_gold
+        FROM d"""
+    )
+    # Typos ("mugg", "caan"): an answer that names no target term exactly may be one edit away from
+    # one (terms of 4+ letters). Only the few answers that failed the exact match are compared.
+    con.execute(
+        """UPDATE qc_eval e SET names_target = true, f_missing_target = false,
+                  f_failed_gold = e.gold AND e.norm <> '' AND NOT e.relation_ok
+           FROM (SELECT DISTINCT x.answer_id FROM qc_eval x
+                 JOIN qc_tokens k ON k.answer_id = x.answer_id AND length(k.token) >= 4
+                 JOIN qc_terms t ON t.kind = x.kind AND t.colour = x.colour AND length(t.term) >= 4
+                 WHERE NOT x.names_target AND damerau_levenshtein(k.token, t.term) <= 1) m
+           WHERE m.answer_id = e.answer_id"""
+    )
+    # Pairwise rules on small candidate sets: answers of one task by other workers (near_duplicate),
+    # a batch's examples (copy_of_example). Similarity is the Jaccard index of the two sets of
+    # words, counted by joins on the word rows (no per-pair Python or list work).
+    pairwise = """ALTER TABLE qc_eval ADD COLUMN near_of VARCHAR;
+            ALTER TABLE qc_eval ADD COLUMN near_score DOUBLE;
+            ALTER TABLE qc_eval ADD COLUMN example_score DOUBLE;
+            CREATE OR REPLACE TEMP TABLE qc_words AS SELECT DISTINCT answer_id, token FROM qc_tokens;
+            CREATE OR REPLACE TEMP TABLE qc_word_n AS SELECT answer_id, count(*) AS n FROM qc_words GROUP BY 1;
+            UPDATE qc_eval e SET near_of = m.other, near_score = m.score FROM (
+                WITH cand AS (
+                    SELECT x.answer_id, y.answer_id AS other
+                    FROM qc_eval x JOIN qc_eval y
+                      ON x.task_id = y.task_id AND x.worker_id IS DISTINCT FROM y.worker_id
+                     AND (y.submit_time, y.answer_id) < (x.submit_time, x.answer_id)
+                     AND x.norm <> '' AND y.norm <> '' AND x.norm <> y.norm
+                ), inter AS (
+                    SELECT c.answer_id, c.other, count(*) AS i
+                    FROM cand c JOIN qc_words a ON a.answer_id = c.answer_id
+                    JOIN qc_words b ON b.answer_id = c.other AND b.token = a.token
+                    GROUP BY 1, 2
+                )
+                SELECT i.answer_id, arg_max(i.other, i.i / (na.n + nb.n - i.i)) AS other,
+                       max(i.i / (na.n + nb.n - i.i)) AS score
+                FROM inter i JOIN qc_word_n na ON na.answer_id = i.answer_id JOIN qc_word_n nb ON nb.answer_id = i.other
+                GROUP BY 1) m
+            WHERE m.answer_id = e.answer_id;
+            UPDATE qc_eval e SET example_score = m.score FROM (
+                WITH inter AS (
+                    SELECT x.answer_id, w.example, count(*) AS i
+                    FROM qc_eval x JOIN qc_words a ON a.answer_id = x.answer_id
+                    JOIN qc_example_words w ON w.batch_id = x.batch_id AND w.token = a.token
+                    GROUP BY 1, 2
+                )
+                SELECT i.answer_id, max(i.i / (na.n + ex.n - i.i)) AS score
+                FROM inter i JOIN qc_word_n na USING (answer_id)
+                JOIN (SELECT example, count(*) AS n FROM qc_example_words GROUP BY 1) ex USING (example)
+                GROUP BY 1) m
+            WHERE m.answer_id = e.answer_id"""
+    for statement in pairwise.split(";\n"):
+        con.execute(statement)
+
+
+_REASONS = {
+    "empty": "'empty answer'",
+    "too_short": "'too short: ' || n_words || ' word' || CASE WHEN n_words = 1 THEN '' ELSE 's' END "
+    "|| ' (at least {min_words})'",
+    "too_long": "'too long: ' || n_words || ' words (at most {max_words})'",
+    "not_english": "'not English-like: ' || CASE WHEN n_ascii_letters < {ascii} * n_letters "
+    "THEN CAST(round(100.0 * n_ascii_letters / greatest(n_letters, 1)) AS INTEGER) || '% of letters are a-z' "
+    "ELSE n_common || ' of ' || n_words || ' words are common English words' END",
+    "missing_target": "'does not name the moved object (' || coalesce(colour || ' ', '') || coalesce(kind, '?') || ')'",
+    "mentions_unseen": "'mentions what the robot cannot see: ' || array_to_string(unseen, ', ')",
+    "duplicate": "'duplicate of an earlier answer' || CASE WHEN prev_min_task <> task_sig OR prev_max_task <> task_sig "
+    "THEN ' for a different task' ELSE ' by another worker' END",
+    "near_duplicate": "'near-duplicate (' || CAST(round(100 * near_score) AS INTEGER) || '% similar) of answer ' "
+    "|| near_of || ' by another worker'",
+    "copy_of_example": "'copies the HIT''s example (' || CAST(round(100 * example_score) AS INTEGER) || '% similar)'",
+    "too_fast": "'too fast: ' || round(seconds, 1) || ' s for the pair' || CASE WHEN seconds_estimated "
+    "THEN ' (WorkTimeInSeconds / pairs)' ELSE '' END || ' (at least {min_seconds})'",
+    "failed_gold": "'failed gold unit: ' || CASE WHEN NOT names_target THEN 'does not name the ' || "
+    "coalesce(kind, 'target') ELSE 'does not say ' || coalesce(relation, '?') END",
+}
+
+
+def _condition(rule: str, config: QCConfig) -> str:
+    if rule == "near_duplicate":
+        return f"coalesce(near_score >= {config.near_duplicate_jaccard}, false)"
+    if rule == "copy_of_example":
+        return f"coalesce(example_score >= {config.copy_example_jaccard}, false)"
+    return f"f_{rule}"
+
+
+def _flags(con: duckdb.DuckDBPyConnection, config: QCConfig, rules: dict[str, str], run_id: int) -> dict[str, int]:
+    con.execute("DELETE FROM qc_flags")
+    selects = []
+    for rule, action in rules.items():
+        reason = _REASONS[rule].format(
+            min_words=config.min_words,
+            max_words=config.max_words,
+            ascii=config.min_ascii_letter_share,
+            min_seconds=config.min_seconds_per_pair,
+        )
+        selects.append(
+            f"SELECT {run_id}, answer_id, assignment_id, '{rule}', '{action}', {reason} FROM qc_eval "
+            f"WHERE {_condition(rule, config)}"
+        )
+    if selects:
+        con.execute("INSERT INTO qc_flags " + " UNION ALL ".join(selects))
+    return dict(con.execute("SELECT rule, count(*) FROM qc_flags GROUP BY 1 ORDER BY 1").fetchall())
+
+
+def _workers(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int) -> None:
+    con.execute("DELETE FROM qc_workers")
+    con.execute(
+        f"""INSERT INTO qc_workers
+        WITH f AS (
+            SELECT answer_id, bool_or(action = 'reject') AS failed, bool_or(rule = 'failed_gold') AS gold_failed
+            FROM qc_flags GROUP BY 1
+        ), w AS (
+            SELECT e.worker_id, any_value(e.source) AS source, count(DISTINCT e.assignment_id) AS n_assignments,
+                   count(*) AS n_answers, count(*) FILTER (WHERE coalesce(f.failed, false)) AS n_failed,
+                   median(e.seconds) AS median_seconds,
+                   count(*) FILTER (WHERE e.gold) AS n_gold,
+                   count(*) FILTER (WHERE e.gold AND NOT coalesce(f.gold_failed, false) AND NOT e.f_empty)
+                       AS n_gold_passed
+            FROM qc_eval e LEFT JOIN f USING (answer_id)
+            WHERE e.worker_id IS NOT NULL
+            GROUP BY 1
+        ), s AS (
+            SELECT *, n_failed / n_answers AS failure_rate,
+                   CASE WHEN n_gold > 0 THEN n_gold_passed / n_gold END AS gold_agreement
+            FROM w
+        ), r AS (
+            SELECT *, list_filter([
+                CASE WHEN n_answers >= {config.worker_min_answers} AND failure_rate > {config.worker_max_failure_rate}
+                     THEN 'failure rate ' || CAST(round(100 * failure_rate) AS INTEGER) || '% (more than '
+                          || CAST(round(100 * {config.worker_max_failure_rate}) AS INTEGER) || '%)' END,
+                CASE WHEN n_gold >= {config.worker_min_gold} AND gold_agreement < {config.worker_min_gold_agreement}
+                     THEN 'gold agreement ' || n_gold_passed || '/' || n_gold END,
+                CASE WHEN n_answers >= {config.worker_min_answers}
+                          AND median_seconds < {config.worker_min_median_seconds}
+                     THEN 'median ' || round(median_seconds, 1) || ' s per pair (under '
+                          || {config.worker_min_median_seconds} || ' s)' END], lambda x: x IS NOT NULL) AS why
+            FROM s
+        )
+        SELECT worker_id, {run_id}, source, n_assignments, n_answers, n_failed, failure_rate, median_seconds,
+               n_gold, n_gold_passed, gold_agreement, len(why) > 0, array_to_string(why, '; ')
+        FROM r"""
+    )
+
+
+def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: datetime) -> dict[str, int]:
+    con.execute("DELETE FROM qc_answer_decisions")
+    con.execute(
+        f"""INSERT INTO qc_answer_decisions
+        WITH f AS (
+            SELECT answer_id, bool_or(action = 'reject') AS rejected, bool_or(action = 'review') AS reviewed,
+                   string_agg(reason, '; ' ORDER BY action, rule) AS reasons
+            FROM qc_flags GROUP BY 1
+        )
+        SELECT a.answer_id, a.assignment_id, {run_id},
+               CASE WHEN coalesce(f.rejected, false) THEN 'reject'
+                    WHEN coalesce(f.reviewed, false) OR coalesce(w.flagged, false) THEN 'review'
+                    ELSE 'approve' END,
+               concat_ws('; ', f.reasons, CASE WHEN w.flagged THEN 'worker flagged: ' || w.flag_reasons END)
+        FROM answers a LEFT JOIN f USING (answer_id) LEFT JOIN qc_workers w USING (worker_id)"""
+    )
+    con.execute("DELETE FROM qc_decisions")
+    con.execute(
+        f"""INSERT INTO qc_decisions
+        WITH d AS (
+            SELECT d.assignment_id, count(*) AS n_answers,
+                   count(*) FILTER (WHERE d.decision = 'reject') AS n_rejected,
+                   count(*) FILTER (WHERE d.decision = 'review') AS n_review,
+                   string_agg(CASE WHEN d.decision <> 'approve' THEN 'pair ' || a.position || ': ' || d.reasons END,
+                              ' | ' ORDER BY a.position) AS reasons
+            FROM qc_answer_decisions d JOIN answers a USING (answer_id)
+            GROUP BY 1
+        ), q AS (
+            SELECT quarantine_key AS assignment_id, string_agg(reason, '; ' ORDER BY position) AS reasons
+            FROM ingest_quarantine GROUP BY 1
+        ), r AS (
+            SELECT s.assignment_id, coalesce(d.n_answers, 0) AS n_answers, coalesce(d.n_rejected, 0) AS n_rejected,
+                   coalesce(d.n_review, 0) AS n_review, d.reasons, q.reasons AS quarantine, w.flagged, w.flag_reasons,
+                   o.decision AS o_decision, o.reason AS o_reason
+            FROM assignments s LEFT JOIN d USING (assignment_id) LEFT JOIN q USING (assignment_id)
+            LEFT JOIN qc_workers w ON w.worker_id = s.worker_id
+            LEFT JOIN qc_overrides o USING (assignment_id)
+        )
+        SELECT assignment_id, {run_id},
+               CASE WHEN o_decision IS NOT NULL THEN o_decision
+                    WHEN n_answers > 0 AND n_rejected >= {config.assignment_reject_share} * n_answers THEN 'reject'
+                    WHEN n_answers = 0 OR n_rejected + n_review > 0 OR quarantine IS NOT NULL
+                         OR coalesce(flagged, false) THEN 'review'
+                    ELSE 'approve' END,
+               CASE WHEN o_decision IS NOT NULL THEN 'decided by a person: ' || o_reason
+                    ELSE concat_ws(' | ',
+                        CASE WHEN n_answers = 0 THEN 'no answer could be mapped to a task' END,
+                        CASE WHEN n_answers > 0 AND n_rejected >= {config.assignment_reject_share} * n_answers
+                             THEN n_rejected || ' of ' || n_answers || ' answers rejected' END,
+                        reasons,
+                        CASE WHEN quarantine IS NOT NULL THEN 'quarantined: ' || quarantine END,
+                        CASE WHEN flagged THEN 'worker flagged: ' || flag_reasons END)
+               END,
+               n_answers, n_rejected, n_review, o_decision IS NOT NULL
+        FROM r"""
+    )
+    # Answers follow a rejected assignment; a person's approval approves what no rule rejected.
+    con.execute(
+        """UPDATE qc_answer_decisions a SET decision = 'reject',
+                  reasons = concat_ws('; ', nullif(a.reasons, ''), 'assignment rejected')
+           FROM qc_decisions d WHERE d.assignment_id = a.assignment_id AND d.decision = 'reject'
+             AND a.decision <> 'reject'"""
+    )
+    con.execute(
+        """UPDATE qc_answer_decisions a SET decision = 'approve',
+                  reasons = concat_ws('; ', nullif(a.reasons, ''), 'approved by a person')
+           FROM qc_decisions d WHERE d.assignment_id = a.assignment_id AND d.overridden AND d.decision = 'approve'
+             AND a.decision = 'review'"""
+    )
+    con.execute(f"INSERT INTO qc_decision_history SELECT {run_id}, assignment_id, decision, reasons FROM qc_decisions")
+    counts = dict(con.execute("SELECT decision, count(*) FROM qc_decisions GROUP BY 1").fetchall())
+    return {
+        "n_answers": con.execute("SELECT count(*) FROM qc_answer_decisions").fetchone()[0],
+        "n_assignments": sum(counts.values()),
+        "approve": counts.get("approve", 0),
+        "reject": counts.get("reject", 0),
+        "review": counts.get("review", 0),
+        "flagged": con.execute("SELECT count(*) FROM qc_workers WHERE flagged").fetchone()[0],
+    }
+
+
+def _store_model_checks(con: duckdb.DuckDBPyConnection, run_id: int, checkpoint: str, scores: dict[str, float]) -> int:
+    """Record the execution check and flag, for review only, answers whose placement fails the program."""
+    con.execute("DELETE FROM qc_model_checks")
+    if not scores:
+        return 0
+    con.executemany(
+        "INSERT INTO qc_model_checks VALUES (?, ?, ?, ?, ?)",
+        [[aid, run_id, checkpoint, float(s), float(s) >= 0.5] for aid, s in sorted(scores.items())],
+    )
+    return con.execute(
+        f"""INSERT INTO qc_flags
+            SELECT {run_id}, m.answer_id, a.assignment_id, 'model_check', 'review',
+                   'the model''s placement for it satisfies the task in '
+                       || CAST(round(100 * m.success) AS INTEGER) || '% of its weight'
+            FROM qc_model_checks m JOIN answers a USING (answer_id) WHERE NOT m.satisfied"""
+    ).fetchone()[0]
+
+
+def model_execution_check(
+    workspace: Workspace, checkpoint: str, answers: list[tuple[str, str, str]], device: str = "cpu"
+) -> dict[str, float]:
+    """Success of the model's placement for each (answer_id, task_id, text): the weight of its
+    particles that satisfy the task's program (``paragon.evaluation.score``), one forward pass
+    with seed 0. Empty texts are skipped. A review signal only, never a rejection.
+    """
+    try:
+        from paragon.cache import Encoders, attach_features
+        from paragon.data import examples_for
+        from paragon.evaluation import predict_examples, score
+        from paragon.training import load_checkpoint, resolve_checkpoint, seed_for
+    except ImportError as error:  # the model package is optional for the data side
+        raise ValueError(f"qc --with-model needs the paragon model package: {error}") from error
+    answers = [a for a in answers if a[2].strip()]
+    if not answers:
+        return {}
+    loaded = load_checkpoint(resolve_checkpoint(workspace, checkpoint), device)
+    examples = examples_for(workspace, [a[1] for a in answers], [a[2] for a in answers], source="qc")
+    attach_features(examples, workspace, Encoders(loaded.config, device=device), "given")
+    predictions = predict_examples(loaded, examples, seed_for(0, 0), device=device)
+    return {a[0]: float(s) for a, s in zip(answers, score(examples, predictions))}
+
+
+def write_decisions(
+    workspace: Workspace, out: Path, plain: Path | None = None, include_decided: bool = False
+) -> dict[str, Any]:
+    """Write the current decisions: MTurk's upload format to ``out``, a plain CSV to ``plain``.
+
+    The upload file is the batch-results CSV again (each assignment's latest row as ingested,
+    every column of its file, columns of several files merged in first-seen order) with ``x`` in
+    Approve for approved assignments and the reasons in Reject for rejected ones; assignments to
+    review get neither. By default only assignments MTurk still shows as Submitted are written
+    (MTurk cannot take a second decision); ``include_decided`` writes all of them. The plain CSV
+    (default: ``out`` with ``.plain.csv``) has one row per assignment: ids, channel, source,
+    status, decision, reasons and answer counts, for platforms other than MTurk.
+    """
+    import csv
+
+    plain = plain if plain is not None else out.with_name(out.stem + ".plain.csv")
+    with workspace.connect(read_only=True) as con:
+        where = "" if include_decided else "WHERE coalesce(a.status, 'Submitted') = 'Submitted'"
+        rows = con.execute(
+            f"""SELECT a.assignment_id, a.hit_id, a.worker_id, a.batch_id, a.channel, a.source, a.status,
+                       d.decision, d.reasons, d.n_answers, d.n_rejected, d.n_review, r.raw
+                FROM assignments a JOIN qc_decisions d USING (assignment_id)
+                LEFT JOIN ingest_raw_rows r ON r.row_hash = a.row_hash
+                {where}
+                ORDER BY a.file_sha256, a.row_number"""
+        ).fetchall()
+    header: dict[str, None] = {}
+    records = []
+    for row in rows:
+        raw = json.loads(row[12]) if row[12] else {"AssignmentId": row[0], "HITId": row[1], "WorkerId": row[2]}
+        raw = {k: ("" if v is None else str(v)) for k, v in raw.items() if k not in ("Approve", "Reject")}
+        for key in raw:
+            header.setdefault(key)
+        decision, reasons = row[7], row[8] or ""
+        raw["Approve"] = "x" if decision == "approve" else ""
+        raw["Reject"] = (reasons or "rejected by quality control")[:1000] if decision == "reject" else ""
+        records.append(raw)
+    columns = [*header, "Approve", "Reject"]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "w", encoding="utf-8", newline="") as handle:
+        writer = csv.writer(handle, quoting=csv.QUOTE_ALL, lineterminator="\r\n")
+        writer.writerow(columns)
+        for record in records:
+            writer.writerow([record.get(c, "") for c in columns])
+    plain_columns = [
+        "assignment_id", "hit_id", "worker_id", "batch_id", "channel", "source", "status", "decision", "reasons",
+        "n_answers", "n_rejected", "n_review",
+    ]  # fmt: skip
+    with open(plain, "w", encoding="utf-8", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(plain_columns)
+        for row in rows:
+            writer.writerow(["" if v is None else v for v in row[:12]])
+    counts: dict[str, int] = {}
+    for row in rows:
+        counts[row[7]] = counts.get(row[7], 0) + 1
+    return {"mturk": out, "plain": plain, "assignments": len(rows), "decisions": counts}
+
+
+def set_override(workspace: Workspace, assignment_id: str, decision: str, reason: str) -> None:
+    """Record a person's decision for an assignment; it wins over the rules from the next ``qc`` on."""
+    if decision not in ("approve", "reject"):
+        raise ValueError(f"decision {decision!r}: expected approve or reject")
+    with workspace.connect() as con:
+        if not con.execute("SELECT count(*) FROM assignments WHERE assignment_id = ?", [assignment_id]).fetchone()[0]:
+            raise ValueError(f"no assignment {assignment_id!r} in this workspace")
+        con.execute(
+            "INSERT OR REPLACE INTO qc_overrides VALUES (?, ?, ?, ?)",
+            [assignment_id, decision, reason or "reviewed", datetime.now(timezone.utc).replace(tzinfo=None)],
+        )
+
+
+def simulated_crowd_scores(workspace: Workspace, simulated_workers: Path) -> dict[str, Any]:
+    """Precision and recall of QC against the planted bad workers of ``simulate-workers``.
+
+    The truth is ``simulated_workers.json`` (kind ``good`` or a bad kind); only workers that
+    answered count. Two readings of "caught":
+
+    * ``assignments``: QC flagged the worker or rejected one of its assignments (what the worker
+      feels on MTurk);
+    * ``answers``: QC flagged the worker or rejected any one of its answers (stricter: a good
+      worker's single vague answer to a gold unit counts against precision).
+    """
+    truth = {wid: info["kind"] for wid, info in json.loads(Path(simulated_workers).read_text())["workers"].items()}
+    with workspace.connect(read_only=True) as con:
+        rows = con.execute(
+            """SELECT w.worker_id, w.flagged, coalesce(s.n, 0) > 0, coalesce(r.n, 0) > 0
+               FROM qc_workers w
+               LEFT JOIN (SELECT a.worker_id, count(*) AS n FROM qc_decisions d JOIN assignments a USING (assignment_id)
+                          WHERE d.decision = 'reject' GROUP BY 1) s USING (worker_id)
+               LEFT JOIN (SELECT a.worker_id, count(*) AS n FROM qc_answer_decisions d JOIN answers a USING (answer_id)
+                          WHERE d.decision = 'reject' GROUP BY 1) r USING (worker_id)"""
+        ).fetchall()
+    rows = [r for r in rows if r[0] in truth]
+    bad = {r[0] for r in rows if truth[r[0]] != "good"}
+    out: dict[str, Any] = {"workers": len(rows), "bad_workers": len(bad)}
+    for name, index in (("assignments", 2), ("answers", 3)):
+        caught = {r[0] for r in rows if r[1] or r[index]}
+        tp, fp, fn = len(caught & bad), len(caught - bad), len(bad - caught)
+        by_kind: dict[str, list[int]] = {}
+        for wid, *_ in rows:
+            counts = by_kind.setdefault(truth[wid], [0, 0])
+            counts[0] += int(wid in caught)
+            counts[1] += 1
+        out[name] = {
+            "true_positives": tp,
+            "false_positives": fp,
+            "false_negatives": fn,
+            "precision": tp / (tp + fp) if tp + fp else None,
+            "recall": tp / (tp + fn) if tp + fn else None,
+            "caught_by_kind": {k: f"{v[0]}/{v[1]}" for k, v in sorted(by_kind.items())},
+        }
+    return out

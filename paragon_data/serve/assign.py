@@ -1,0 +1,222 @@
+"""Which HIT an annotator gets next, and taking in a submission.
+
+Rules (each enforced inside one write transaction, so concurrent requests cannot break them):
+
+- a HIT goes to at most A distinct annotators (A = ``assignments`` in batch.json): its slots are
+  taken by submissions and by leases that have not timed out;
+- never twice to the same annotator: an annotator who submitted a HIT is never offered it again;
+  one who holds an unexpired lease gets the same HIT (same assignment) back when reloading;
+- a lease not submitted within the timeout frees its slot and the HIT is offered again;
+- a submission counts once per (annotator, HIT): a second one is acknowledged as a duplicate and
+  changes nothing. A late submission (lease timed out), or one whose lease is gone, is still
+  taken while the HIT has a free slot; once others hold or filled it, it is refused (409), so no
+  HIT ever gets more than A answers.
+
+HITs are offered in manifest order, so early HITs are finished first.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from enum import Enum
+
+from paragon_data.serve.batch import Batch
+from paragon_data.serve.store import Store, new_assignment_id
+
+
+@dataclass(frozen=True)
+class Lease:
+    assignment_id: str
+    hit_id: str
+    accepted_at: float
+    expires_at: float
+
+
+@dataclass(frozen=True)
+class Next:
+    """What an annotator gets: a lease, or none with the number of HITs held by others for now."""
+
+    lease: Lease | None
+    submitted: int  # HITs this annotator has submitted
+    waiting: int  # HITs not available now only because others hold unexpired leases on them
+
+
+class Outcome(Enum):
+    STORED = "stored"
+    DUPLICATE = "duplicate"
+
+
+class AssignmentError(Exception):
+    """A submission that cannot be taken; ``status`` is the HTTP status to answer with."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+def next_hit(store: Store, batch: Batch, annotator_id: str, timeout_s: float, max_hits: int = 0) -> Next:
+    """The annotator's current lease, or a new one on the first HIT with a free slot.
+
+    ``max_hits`` > 0 caps the HITs one annotator submits (a Prolific study pays for a fixed amount).
+    """
+    with store.write(durable=False) as con:  # a lease lost to a power cut only means the HIT is offered again
+        now = store.clock()
+        mine = {
+            row["hit_id"]: row
+            for row in con.execute("SELECT * FROM assignments WHERE annotator_id = ?", [annotator_id])
+        }
+        submitted = sum(1 for row in mine.values() if row["submitted_at"] is not None)
+        for row in sorted(mine.values(), key=lambda r: r["accepted_at"]):
+            if row["submitted_at"] is None and row["expires_at"] > now and batch.hit(row["hit_id"]):
+                lease = Lease(row["assignment_id"], row["hit_id"], row["accepted_at"], row["expires_at"])
+                return Next(lease, submitted, 0)
+        if max_hits and submitted >= max_hits:
+            return Next(None, submitted, 0)
+        taken: dict[str, int] = dict(
+            con.execute(
+                "SELECT hit_id, count(*) FROM assignments WHERE annotator_id != ? "
+                "AND (submitted_at IS NOT NULL OR expires_at > ?) GROUP BY hit_id",
+                [annotator_id, now],
+            ).fetchall()
+        )
+        submitted_by_others: dict[str, int] = dict(
+            con.execute(
+                "SELECT hit_id, count(*) FROM assignments WHERE annotator_id != ? AND submitted_at IS NOT NULL "
+                "GROUP BY hit_id",
+                [annotator_id],
+            ).fetchall()
+        )
+        waiting = 0
+        for hit in batch.hits:
+            own = mine.get(hit.hit_id)
+            if own is not None and own["submitted_at"] is not None:
+                continue
+            if taken.get(hit.hit_id, 0) >= batch.assignments:
+                if submitted_by_others.get(hit.hit_id, 0) < batch.assignments:
+                    waiting += 1
+                continue
+            expires = now + timeout_s
+            if own is None:
+                assignment_id = new_assignment_id()
+                con.execute(
+                    "INSERT INTO assignments (assignment_id, hit_id, annotator_id, accepted_at, expires_at) "
+                    "VALUES (?, ?, ?, ?, ?)",
+                    [assignment_id, hit.hit_id, annotator_id, now, expires],
+                )
+            else:  # an expired lease of this annotator on a HIT that still has room: renew it
+                assignment_id = own["assignment_id"]
+                con.execute(
+                    "UPDATE assignments SET accepted_at = ?, expires_at = ? WHERE assignment_id = ?",
+                    [now, expires, assignment_id],
+                )
+            return Next(Lease(assignment_id, hit.hit_id, now, expires), submitted, 0)
+        return Next(None, submitted, waiting)
+
+
+def _submit_work(store: Store, batch: Batch, annotator_id: str, hit_id: str, answers: dict[str, str]):
+    if batch.hit(hit_id) is None:
+        raise AssignmentError(400, f"hit_id {hit_id!r} is not a HIT of batch {batch.batch_id}")
+    encoded = json.dumps(answers, ensure_ascii=False, sort_keys=True)
+
+    def work(con) -> Outcome:
+        now = store.clock()
+        row = con.execute(
+            "SELECT * FROM assignments WHERE hit_id = ? AND annotator_id = ?", [hit_id, annotator_id]
+        ).fetchone()
+        if row is not None and row["submitted_at"] is not None:
+            return Outcome.DUPLICATE
+        if row is None or row["expires_at"] <= now:
+            others = con.execute(
+                "SELECT count(*) FROM assignments WHERE hit_id = ? AND annotator_id != ? "
+                "AND (submitted_at IS NOT NULL OR expires_at > ?)",
+                [hit_id, annotator_id, now],
+            ).fetchone()[0]
+            if others >= batch.assignments:
+                if row is None:
+                    raise AssignmentError(
+                        409, f"HIT {hit_id} was not handed to you and others hold it; open your link again"
+                    )
+                raise AssignmentError(
+                    409,
+                    f"your time for HIT {hit_id} ran out and it went to other annotators; "
+                    "open your link again for another HIT",
+                )
+        if row is None:  # its lease was lost (a power cut) or never taken: the HIT has room, so take it
+            con.execute(
+                "INSERT INTO assignments VALUES (?, ?, ?, ?, ?, ?, ?)",
+                [new_assignment_id(), hit_id, annotator_id, now, now, now, encoded],
+            )
+        else:
+            con.execute(
+                "UPDATE assignments SET submitted_at = ?, answers = ? WHERE assignment_id = ?",
+                [now, encoded, row["assignment_id"]],
+            )
+        return Outcome.STORED
+
+    return work
+
+
+def submit(store: Store, batch: Batch, annotator_id: str, hit_id: str, answers: dict[str, str]) -> Outcome:
+    """Store validated answers for (annotator, HIT) in one transaction; on disk when this returns."""
+    return store.commit_grouped(_submit_work(store, batch, annotator_id, hit_id, answers))
+
+
+async def submit_async(store: Store, batch: Batch, annotator_id: str, hit_id: str, answers: dict[str, str]) -> Outcome:
+    """``submit`` for the event loop (the transaction runs in the store's writer thread)."""
+    return await store.commit_grouped_async(_submit_work(store, batch, annotator_id, hit_id, answers))
+
+
+@dataclass(frozen=True)
+class Progress:
+    hits: int
+    done: int  # HITs with A submissions
+    assigned: int  # not done, with at least one unexpired lease
+    open: int  # not done, nobody working on them now
+    submissions: int
+    expected: int  # hits x A
+    per_annotator: list[dict]  # annotator_id, kind, submitted, working
+
+
+def progress(store: Store, batch: Batch) -> Progress:
+    now = store.clock()
+    with store.read() as con:
+        per_hit = {
+            row["hit_id"]: (row["submitted"], row["active"])
+            for row in con.execute(
+                "SELECT hit_id, count(submitted_at) AS submitted, "
+                "sum(CASE WHEN submitted_at IS NULL AND expires_at > ? THEN 1 ELSE 0 END) AS active "
+                "FROM assignments GROUP BY hit_id",
+                [now],
+            )
+        }
+        per_annotator = [
+            dict(row)
+            for row in con.execute(
+                "SELECT a.annotator_id, a.kind, count(s.submitted_at) AS submitted, "
+                "sum(CASE WHEN s.assignment_id IS NOT NULL AND s.submitted_at IS NULL AND s.expires_at > ? "
+                "THEN 1 ELSE 0 END) AS working "
+                "FROM annotators a LEFT JOIN assignments s USING (annotator_id) "
+                "GROUP BY a.annotator_id, a.kind ORDER BY a.kind, a.annotator_id",
+                [now],
+            )
+        ]
+    done = assigned = 0
+    submissions = 0
+    for hit in batch.hits:
+        submitted, active = per_hit.get(hit.hit_id, (0, 0))
+        submissions += submitted
+        if submitted >= batch.assignments:
+            done += 1
+        elif active:
+            assigned += 1
+    return Progress(
+        hits=len(batch.hits),
+        done=done,
+        assigned=assigned,
+        open=len(batch.hits) - done - assigned,
+        submissions=submissions,
+        expected=len(batch.hits) * batch.assignments,
+        per_annotator=per_annotator,
+    )

@@ -1,0 +1,100 @@
+"""Fabricated examples and batches shaped as docs/model-interface.md says (no data.py needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from paragon.configuration_paragon import ParagonConfig
+from paragon.parsing import DEP_LABELS, POS_TAGS, Parse, batch_parses
+
+# Small dimensions so the whole suite runs in seconds on two cores.
+SMALL = ParagonConfig(
+    word_dim=24,
+    visual_dim=16,
+    crop_size=16,
+    crop_cnn_channels=(8, 16),
+    struct_dim=16,
+    mpnn_layers=2,
+    num_slots=3,
+    slot_iters=2,
+    attn_heads=4,
+    recovery_hidden=16,
+    ground_dim=16,
+    num_particles=8,
+    gnn_iters=3,
+    particle_dim=16,
+)
+
+
+def small_config(**changes: object) -> ParagonConfig:
+    return SMALL.replace(**changes)
+
+
+def random_parse(rng: np.random.Generator, n_tokens: int) -> Parse:
+    """A random tree: token 0 is the root, every other token hangs from an earlier one."""
+    heads = [0] + [int(rng.integers(0, i)) for i in range(1, n_tokens)]
+    tokens = tuple(f"w{i}" for i in range(n_tokens))
+    offsets = tuple(int(x) for x in np.cumsum([0] + [len(t) + 1 for t in tokens[:-1]]))
+    return Parse(
+        text=" ".join(tokens),
+        tokens=tokens,
+        offsets=offsets,
+        pos_ids=tuple(int(x) for x in rng.integers(1, len(POS_TAGS), n_tokens)),
+        heads=tuple(heads),
+        dep_ids=tuple(int(x) for x in rng.integers(0, len(DEP_LABELS), n_tokens)),
+    )
+
+
+def make_example(config: ParagonConfig, seed: int, n_tokens: int = 7, n_objects: int = 4) -> dict:
+    """One example's unpadded tensors."""
+    rng = np.random.default_rng(seed)
+    g = torch.Generator().manual_seed(seed)
+    S = config.crop_size
+    centres = torch.rand(n_objects, 2, generator=g) * 0.8 + 0.1
+    return {
+        "parse": random_parse(rng, n_tokens),
+        "word_emb": torch.randn(n_tokens, config.word_dim, generator=g),
+        "obj_feat": torch.randn(n_objects, config.visual_dim, generator=g),
+        "obj_crops": torch.rand(n_objects, 3, S, S, generator=g),
+        "obj_pos": torch.rand(n_objects, 2, generator=g) * 2 - 1,
+        "obj_box": torch.cat([centres - 0.05, centres + 0.05], dim=-1),
+        "target_pos": torch.rand(2, generator=g) * 2 - 1,
+        "subject_index": int(rng.integers(0, n_objects)),
+    }
+
+
+def collate(examples: list[dict]) -> dict[str, torch.Tensor]:
+    """Pad examples into a batch: zeros at padding, masks marking real entries."""
+    B = len(examples)
+    L = max(len(e["parse"]) for e in examples)
+    n_obj = max(e["obj_pos"].shape[0] for e in examples)
+    batch = batch_parses([e["parse"] for e in examples], max_len=L)
+    Dw, Dv = examples[0]["word_emb"].shape[1], examples[0]["obj_feat"].shape[1]
+    S = examples[0]["obj_crops"].shape[-1]
+    word_emb = torch.zeros(B, L, Dw)
+    obj_feat, obj_crops = torch.zeros(B, n_obj, Dv), torch.zeros(B, n_obj, 3, S, S)
+    obj_pos, obj_box = torch.zeros(B, n_obj, 2), torch.zeros(B, n_obj, 4)
+    obj_mask = torch.zeros(B, n_obj, dtype=torch.bool)
+    for b, e in enumerate(examples):
+        n, m = e["word_emb"].shape[0], e["obj_pos"].shape[0]
+        word_emb[b, :n] = e["word_emb"]
+        obj_feat[b, :m], obj_crops[b, :m] = e["obj_feat"], e["obj_crops"]
+        obj_pos[b, :m], obj_box[b, :m] = e["obj_pos"], e["obj_box"]
+        obj_mask[b, :m] = True
+    batch.update(
+        word_emb=word_emb,
+        obj_feat=obj_feat,
+        obj_crops=obj_crops,
+        obj_mask=obj_mask,
+        obj_pos=obj_pos,
+        obj_box=obj_box,
+        target_pos=torch.stack([e["target_pos"] for e in examples]),
+        subject_index=torch.tensor([e["subject_index"] for e in examples]),
+    )
+    return batch
+
+
+def make_batch(config: ParagonConfig, batch_size: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
+    """A batch of examples of different lengths and object counts (so padding is exercised)."""
+    return collate([make_example(config, seed + b, n_tokens=5 + 2 * b, n_objects=3 + b) for b in range(batch_size)])

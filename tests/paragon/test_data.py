@@ -1,0 +1,163 @@
+"""paragon.data and paragon.cache on a small generated workspace."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from paragon.cache import Encoders, FeatureCache, attach_features, content_key
+from paragon.configuration_paragon import ParagonConfig
+from paragon.data import DataSelection, collate, denormalise, load_examples, load_selection, normalise
+from paragon.encoders import CLIPTextEncoder, tiny_random_clip
+from paragon_data.workspace import Workspace
+from tests.paragon.workspaces import copy_workspace, generated_source, tiny_clip_dir, tiny_model
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny models run faster on one thread than on two contended ones."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
+    base = tmp_path_factory.getbasetemp()
+    return copy_workspace(generated_source(base), tmp_path_factory.mktemp("data") / "ws")
+
+
+@pytest.fixture(scope="module")
+def config(tmp_path_factory: pytest.TempPathFactory) -> ParagonConfig:
+    return ParagonConfig.from_dict(
+        {**ParagonConfig().to_dict(), **tiny_model(tiny_clip_dir(tmp_path_factory.getbasetemp()))}
+    )
+
+
+def test_selection_reads_the_structured_split_and_every_object(ws: Workspace) -> None:
+    with ws.connect(read_only=True) as con:
+        expected = dict(con.execute("SELECT split, count(*) FROM tasks GROUP BY split").fetchall())
+        n_objects = dict(con.execute("SELECT scene_id, count(*) FROM objects GROUP BY scene_id").fetchall())
+    train, test = load_examples(ws, split="train"), load_examples(ws, split="test")
+    assert len(train) == expected["train"] and len(test) == expected["test"]
+    assert len(load_examples(ws, split=None)) == len(train) + len(test)
+    assert len(load_examples(ws, split="test", limit=3)) == 3
+    for ex in train + test:
+        assert ex.source == "template" and ex.split in ("train", "test")
+        assert len(ex.obj_pos) == n_objects[ex.task.scene_id] == len(ex.obj_box)
+        assert ex.subject_index == ex.task.target_index
+        assert np.all(np.abs(ex.obj_pos) <= 1.0) and np.all((ex.obj_box >= 0) & (ex.obj_box <= 1))
+    assert [ex.task_id for ex in train] == sorted(ex.task_id for ex in train)
+
+
+def test_human_source_reads_ingests_view(tmp_path: Path, ws: Workspace) -> None:
+    assert load_examples(ws, split="train", source="human") == []  # nothing ingested yet
+    other = copy_workspace(ws.root, tmp_path / "ws")
+    with other.connect() as con:
+        con.execute("DROP VIEW IF EXISTS human_instructions")
+    with pytest.raises(ValueError, match="human_instructions"):
+        load_examples(other, split="train", source="human")
+    with other.connect() as con:  # a stand-in for ingest's view, with the columns it has
+        con.execute(
+            "CREATE VIEW human_instructions AS SELECT task_id || '-a' AS instruction_id, task_id, "
+            "'put it to the left of the bowl' AS text, CASE WHEN split = 'train' THEN 'train' ELSE 'val' END AS split, "
+            "'human' AS source FROM tasks"
+        )
+    human = load_examples(other, split="val", source="human")
+    assert human and all(ex.text == "put it to the left of the bowl" and ex.source == "human" for ex in human)
+    assert all(ex.instruction_id.endswith("-a") for ex in human)
+    assert len(human) + len(load_examples(other, split="train", source="human")) == len(load_examples(other, None))
+
+
+def test_normalise_and_denormalise_are_inverse() -> None:
+    bounds = (-0.4, 0.4, -0.27, 0.3)
+    corners = np.array([[-0.4, -0.27], [0.4, 0.3], [0.0, 0.015]])
+    assert np.allclose(normalise(corners, bounds), [[-1, -1], [1, 1], [0, 0]])
+    points = np.random.default_rng(0).uniform(-1, 1, (5, 7, 2))
+    batch_bounds = np.array(
+        [[-0.4, 0.4, -0.27, 0.3], [-0.5, 0.3, -0.2, 0.4], [0, 1, 0, 2], [-1, 1, -1, 1], [2, 3, 4, 5]]
+    )
+    metres = denormalise(points, batch_bounds[:, None])
+    assert np.allclose(normalise(metres, batch_bounds[:, None]), points)
+    tensor = torch.as_tensor(points)
+    back = normalise(
+        denormalise(tensor, torch.as_tensor(batch_bounds)[:, None]), torch.as_tensor(batch_bounds)[:, None]
+    )
+    assert isinstance(back, torch.Tensor) and torch.allclose(back, tensor)
+
+
+def test_collate_pads_and_masks(ws: Workspace, config: ParagonConfig) -> None:
+    examples = load_examples(ws, split="train")[:5]
+    attach_features(examples, ws, Encoders(config), "template-train")
+    batch = collate(examples)
+    b, lengths, counts = len(examples), [len(ex.parse) for ex in examples], [len(ex.obj_pos) for ex in examples]
+    L, n_obj = max(lengths), max(counts)
+    assert batch["word_emb"].shape == (b, L, 32) and batch["pos_ids"].shape == (b, L)
+    assert batch["obj_crops"].shape == (b, n_obj, 3, 16, 16) and batch["obj_pos"].shape == (b, n_obj, 2)
+    assert batch["obj_box"].shape == (b, n_obj, 4) and batch["target_pos"].shape == (b, 2)
+    assert batch["subject_index"].tolist() == [ex.subject_index for ex in examples]
+    assert batch["token_mask"].sum(1).tolist() == lengths and batch["obj_mask"].sum(1).tolist() == counts
+    for i, (n, o) in enumerate(zip(lengths, counts)):
+        assert torch.all(batch["word_emb"][i, n:] == 0) and torch.all(batch["pos_ids"][i, n:] == 0)
+        assert torch.all(batch["obj_crops"][i, o:] == 0) and torch.all(batch["obj_pos"][i, o:] == 0)
+    crops = batch["obj_crops"][batch["obj_mask"]]
+    assert 0.0 <= crops.min() and crops.max() <= 1.0 and crops.max() > 0.1
+    # Edges join real tokens of the same example only; each token has its head edge(s).
+    src, dst = batch["edge_index"]
+    assert torch.equal(src // L, dst // L)
+    assert batch["token_mask"].reshape(-1)[src].all() and batch["token_mask"].reshape(-1)[dst].all()
+    roots = sum(len(ex.parse.roots) for ex in examples)
+    assert batch["edge_index"].shape[1] == batch["edge_type"].shape[0] == 2 * (sum(lengths) - roots) + roots
+    # Frozen crop features instead of pixels.
+    for ex in examples:
+        ex.obj_feat, ex.crops = np.ones((len(ex.obj_pos), 7), np.float32), None
+    featured = collate(examples)
+    assert "obj_crops" not in featured and featured["obj_feat"].shape == (b, n_obj, 7)
+    assert featured["obj_feat"][~featured["obj_mask"]].abs().sum() == 0
+
+
+def test_feature_cache_hits_then_invalidates_on_a_new_encoder_id(tmp_path: Path) -> None:
+    cache = FeatureCache(tmp_path / "cache")
+    calls: list[list[int]] = []
+
+    def compute(missing: list[int]) -> list[np.ndarray]:
+        calls.append(missing)
+        return [np.full((i + 1, 3), i, np.float32) for i in missing]
+
+    keys = [content_key(f"text {i}") for i in range(4)]
+    first = cache.fetch("text-x", "x:v1", "train", keys, compute)
+    again = FeatureCache(tmp_path / "cache").fetch("text-x", "x:v1", "train", keys, compute)
+    assert calls == [[0, 1, 2, 3]] and all(np.array_equal(a, b) for a, b in zip(first, again))
+    assert [len(v) for v in again] == [1, 2, 3, 4]
+    fresh = FeatureCache(tmp_path / "cache")
+    fresh.fetch("text-x", "x:v2", "train", keys[:2], compute)
+    assert calls[-1] == [0, 1] and fresh.stats.invalidated == 1 and fresh.encoder_id("text-x") == "x:v2"
+    fresh.fetch("text-x", "x:v2", "train", keys, compute)
+    assert calls[-1] == [2, 3]
+
+
+def test_features_are_cached_in_the_workspace_and_invalidated_by_the_encoder(
+    tmp_path: Path, ws: Workspace, config: ParagonConfig
+) -> None:
+    selection = DataSelection(split="test")
+    first = load_selection(ws, selection)
+    n = len(first)
+    stats = attach_features(first, ws, Encoders(config), "template-test").stats
+    assert stats.hits == 0 and stats.misses == 3 * n  # parses, text vectors, crops
+    second = load_selection(ws, selection)
+    stats = attach_features(second, ws, Encoders(config), "template-test").stats
+    assert stats.hits == 3 * n and stats.misses == 0
+    for a, b in zip(first, second):
+        assert a.parse == b.parse and np.array_equal(a.word_emb, b.word_emb) and np.array_equal(a.crops, b.crops)
+    # Another text encoder (different weights, so another id): its vectors are recomputed.
+    model, tokenizer = tiny_random_clip(seed=1, dim=32)
+    other = CLIPTextEncoder(model, tokenizer, name=str(config.clip_name_or_path))
+    third = load_selection(ws, selection)
+    stats = attach_features(third, ws, Encoders(config, text=other), "template-test").stats
+    assert stats.invalidated == 1 and stats.misses == n and stats.hits == 2 * n
+    assert not np.array_equal(third[0].word_emb, first[0].word_emb)
+    assert FeatureCache(ws.root / "cache").encoder_id("text-clip-text") == other.encoder_id

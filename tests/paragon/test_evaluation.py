@@ -1,0 +1,202 @@
+"""Evaluation's scoring (independent of model quality), stored results, predict, and the CLI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from paragon.data import DataSelection, load_examples
+from paragon.evaluation import Predictions, evaluate, placements_for, score, summarise
+from paragon.predict import predict
+from paragon.training import train
+from paragon_data.cli import app
+from paragon_data.programs import Program, success
+from paragon_data.workspace import Workspace
+from tests.paragon.workspaces import copy_workspace, generated_source, tiny_clip_dir, tiny_model, tiny_recipe
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny models run faster on one thread than on two contended ones."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
+    base = tmp_path_factory.getbasetemp()
+    return copy_workspace(generated_source(base), tmp_path_factory.mktemp("evaluation") / "ws")
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_clip_dir(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="module")
+def checkpoint(ws: Workspace, clip: Path) -> Path:
+    return train(ws, tiny_recipe(clip, name="tinyeval", max_steps=2), progress=False).checkpoint
+
+
+def _far(example) -> np.ndarray:
+    xmin, xmax, ymin, ymax = example.bounds
+    return np.array([xmax + 1.0, ymax + 1.0])  # off the table: fails every program
+
+
+def test_score_is_programs_success_on_hand_made_particles(ws: Workspace) -> None:
+    examples = load_examples(ws, split=None)
+    k = 6
+    at_truth = np.stack([np.repeat(ex.task.after[None], k, axis=0) for ex in examples])
+    far = np.stack([np.repeat(_far(ex)[None], k, axis=0) for ex in examples])
+    uniform = np.full((len(examples), k), 1.0 / k)
+    with ws.connect(read_only=True) as con:
+        margins = dict(con.execute("SELECT task_id, program_margin FROM tasks").fetchall())
+    truth = score(examples, Predictions(at_truth, uniform))
+    assert np.all(truth[[margins[ex.task_id] > 0 for ex in examples]] == 1.0)
+    assert np.all(score(examples, Predictions(far, uniform)) == 0.0)
+    # Mixed: two particles at the truth carrying 0.7 of the weight, the rest far away.
+    mixed = far.copy()
+    mixed[:, :2] = at_truth[:, :2]
+    weights = np.array([0.4, 0.3, 0.1, 0.1, 0.05, 0.05])[None].repeat(len(examples), 0)
+    got = score(examples, Predictions(mixed, weights))
+    for i, ex in enumerate(examples):
+        expected = success(Program.from_json(ex.program), mixed[i], weights[i], ex.layout)
+        assert got[i] == pytest.approx(expected)
+        if margins[ex.task_id] > 0:
+            assert got[i] == pytest.approx(0.7)
+
+
+def test_summarise_groups_by_category_cell_relation_with_spread(ws: Workspace) -> None:
+    examples = load_examples(ws, split=None)
+    scores = np.stack([np.ones(len(examples)), np.zeros(len(examples))])  # repeat 0 all right, repeat 1 all wrong
+    singles = [i for i, ex in enumerate(examples) if ex.task.category == "single"]
+    scores[1, singles] = 1.0
+    metrics = {(m.group_kind, m.group_name): m for m in summarise(examples, scores)}
+    overall = metrics[("overall", "all")]
+    assert overall.n_examples == len(examples) and overall.per_repeat == (1.0, len(singles) / len(examples))
+    assert overall.success_std == pytest.approx(np.std(overall.per_repeat, ddof=1))
+    single = metrics[("category", "single")]
+    assert single.success == 1.0 and single.success_std == 0.0 and single.n_examples == len(singles)
+    comp = [m for (kind, name), m in metrics.items() if kind == "category" and name != "single"]
+    assert comp and all(m.per_repeat == (1.0, 0.0) and m.success == 0.5 for m in comp)
+    cells = {name for kind, name in metrics if kind == "cell"}
+    assert cells <= {f"{c}/{a}" for c in ("single", "comp", "comp*") for a in ("ambiguous", "unambiguous")}
+    assert sum(m.n_examples for (kind, _), m in metrics.items() if kind == "cell") == len(examples)
+    relations = {r for ex in examples for r in ex.task.relations}
+    assert {name for kind, name in metrics if kind == "relation"} == relations
+
+
+def test_evaluate_stores_metrics_with_spread_and_predictions(ws: Workspace, checkpoint: Path) -> None:
+    result = evaluate(ws, checkpoint, DataSelection(split="test"), repeats=2, seed=1)
+    n = result.n_examples
+    assert result.success.shape == (2, n) and np.all((0 <= result.success) & (result.success <= 1))
+    with ws.connect(read_only=True) as con:
+        run = con.execute(
+            "SELECT repeats, n_examples, success, success_std, len(seeds) FROM evaluation_runs WHERE eval_id = ?",
+            [result.eval_id],
+        ).fetchone()
+        metrics = con.execute(
+            "SELECT group_name, success, success_std, len(per_repeat) FROM evaluation_metrics "
+            "WHERE eval_id = ? AND group_kind = 'category'",
+            [result.eval_id],
+        ).fetchall()
+        rows, k, total = con.execute(
+            "SELECT count(*), min(len(particles)), sum(abs(list_sum(weights) - 1) > 1e-6) FROM predictions "
+            "WHERE eval_id = ?",
+            [result.eval_id],
+        ).fetchone()
+    assert run[:2] == (2, n) and run[2] == pytest.approx(result.metric("overall", "all").success) and run[4] == 2
+    assert {m[0] for m in metrics} <= {"single", "comp", "comp*"} and all(m[3] == 2 for m in metrics)
+    assert rows == 2 * n and k == 8 and total == 0
+    # Scoring the stored particles again gives the stored success (they are table metres).
+    examples = {ex.instruction_id: ex for ex in load_examples(ws, split="test")}
+    with ws.connect(read_only=True) as con:
+        stored = con.execute(
+            "SELECT instruction_id, particles, weights, success FROM predictions WHERE eval_id = ? AND repeat = 0",
+            [result.eval_id],
+        ).fetchall()
+    for iid, particles, weights, value in stored:
+        ex = examples[iid]
+        assert success(Program.from_json(ex.program), np.array(particles), np.array(weights), ex.layout) == value
+    again = evaluate(ws, checkpoint, DataSelection(split="test"), repeats=2, seed=1)
+    assert again.eval_id == result.eval_id and np.array_equal(again.success, result.success)
+    with ws.connect(read_only=True) as con:
+        assert (
+            con.execute("SELECT count(*) FROM predictions WHERE eval_id = ?", [result.eval_id]).fetchone()[0] == 2 * n
+        )
+
+
+def test_placements_for_scores_each_given_instruction(ws: Workspace, checkpoint: Path) -> None:
+    examples = load_examples(ws, split="test")[:3]
+    texts = ["put it to the left of the plate", "move it next to the mug", examples[2].text]
+    values = placements_for(ws, checkpoint, [ex.task_id for ex in examples], texts)
+    assert len(values) == 3 and all(isinstance(v, float) and 0.0 <= v <= 1.0 for v in values)
+    assert placements_for(ws, checkpoint, [], []) == []
+
+
+def test_predict_writes_a_png_with_the_particles(tmp_path: Path, ws: Workspace, checkpoint: Path) -> None:
+    example = load_examples(ws, split="test")[0]
+    out = tmp_path / "p.png"
+    result = predict(ws, checkpoint, example.task_id, example.text, out=out)
+    image = cv2.imread(str(out))
+    assert result.image == out and image is not None and image.shape[1] >= 640
+    weights = [p.weight for p in result.placements]
+    assert len(weights) == 8 and weights == sorted(weights, reverse=True) and sum(weights) == pytest.approx(1.0)
+    assert 0.0 <= result.success <= 1.0
+    assert result.tokens and result.attention["subject"].shape == (len(result.tokens),)
+    assert result.attention["object_belief"].shape[1] == len(example.obj_pos)
+
+
+def test_cli_train_evaluate_predict(tmp_path: Path, ws: Workspace, clip: Path) -> None:
+    runner = CliRunner()
+    overrides = [f"model.{k}={v!r}".replace("'", '"') for k, v in tiny_model(clip).items()]
+    sets = [arg for o in overrides + ["train.log_every=1", "train.num_threads=1"] for arg in ("--set", o)]
+    args = ["train", "-w", str(ws.root), "--recipe", "pretrain", "--max-steps", "2", "--batch-size", "4"]
+    result = runner.invoke(app, [*args, *sets, "--device", "cpu", "--no-progress"])
+    assert result.exit_code == 0, result.output
+    assert "steps 0 -> 2" in result.output and "checkpoint checkpoints/pretrain-" in result.output
+    run_id = result.output.split("run ", 1)[1].split(":", 1)[0]
+    again = runner.invoke(app, [*args, *sets, "--no-progress"])
+    assert again.exit_code == 2 and "--resume" in again.output
+    resumed = runner.invoke(
+        app, [*args[:-4], "--max-steps", "3", "--batch-size", "4", *sets, "--resume", "--no-progress"]
+    )
+    assert resumed.exit_code == 0 and "steps 2 -> 3" in resumed.output, resumed.output
+
+    result = runner.invoke(
+        app, ["evaluate", "-w", str(ws.root), "--ckpt", run_id, "--ckpt", f"{run_id}/last", "--repeats", "2"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "single" in result.output and "±" in result.output and "relation" in result.output
+
+    task = load_examples(ws, split="test")[0].task_id
+    out = tmp_path / "cli.png"
+    result = runner.invoke(
+        app,
+        [
+            "predict",
+            "-w",
+            str(ws.root),
+            "--ckpt",
+            run_id,
+            "--task",
+            task,
+            "--instruction",
+            "put it left of the bowl",
+            "--out",
+            str(out),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert out.is_file() and "weight" in result.output and "success" in result.output and "subject" in result.output
+    missing = runner.invoke(
+        app, ["predict", "-w", str(ws.root), "--ckpt", "nope", "--task", task, "--instruction", "x"]
+    )
+    assert missing.exit_code == 2 and "no checkpoint" in missing.output

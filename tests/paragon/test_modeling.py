@@ -1,0 +1,306 @@
+import math
+
+import pytest
+import torch
+
+from paragon.losses import mixture_nll, paragon_loss
+from paragon.modeling_paragon import (
+    DependencyMPNN,
+    Grounding,
+    ParagonModel,
+    ParticleGNN,
+    SlotAttention,
+    SoftParser,
+    masked_softmax,
+    soft_resample,
+)
+from tests.paragon.factories import collate, make_batch, make_example, small_config
+
+
+def padded_pair(config):
+    """The same example alone (batch of 1) and padded inside a batch of 2 beside a longer one."""
+    short = make_example(config, seed=1, n_tokens=5, n_objects=3)
+    long = make_example(config, seed=2, n_tokens=9, n_objects=6)
+    return collate([short]), collate([short, long])
+
+
+def parser_inputs(batch):
+    return batch["word_emb"], batch["token_mask"], batch["pos_ids"], batch["edge_index"], batch["edge_type"]
+
+
+def close(a, b):
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+# ---- shapes ---------------------------------------------------------------------------------
+
+
+def test_module_shapes(config, batch):
+    B, L = batch["token_mask"].shape
+    n_obj, N, K = batch["obj_mask"].shape[1], config.num_slots, config.num_particles
+    x = DependencyMPNN(config)(batch["pos_ids"], batch["token_mask"], batch["edge_index"], batch["edge_type"])
+    assert x.shape == (B, L, config.struct_dim)
+    slots, attn = SlotAttention(config)(x, batch["token_mask"])
+    assert slots.shape == (B, N, config.struct_dim) and attn.shape == (B, N, L)
+    t = SoftParser(config)(*parser_inputs(batch))
+    assert t.subject_attn.shape == (B, L) and t.object_attn.shape == t.relation_attn.shape == (B, N, L)
+    assert t.subject_emb.shape == (B, config.word_dim) and t.relation_emb.shape == (B, N, config.word_dim)
+    assert t.recovery_loss.shape == (B,)
+    logits, belief = Grounding(config)(t.object_emb, batch["obj_feat"], batch["obj_mask"])
+    assert logits.shape == belief.shape == (B, N, n_obj)
+    particles, log_w = ParticleGNN(config)(
+        t.relation_emb, belief, batch["obj_pos"], batch["obj_box"], batch["obj_mask"], alpha=0.5
+    )
+    assert particles.shape == (B, K, 2) and log_w.shape == (B, K)
+    out = ParagonModel(config)(batch, alpha=0.5)
+    assert out.particles.shape == (B, K, 2) and out.log_weights.shape == (B, K)
+    assert out.object_belief.shape == (B, N, n_obj)
+    assert out.subject_belief.shape == out.subject_logits.shape == (B, n_obj)
+    assert out.recovery_loss.shape == (B,)
+
+
+def test_distributions_are_normalised_and_particles_in_the_square(config, batch):
+    out = ParagonModel(config)(batch, alpha=0.5)
+    mask, obj_mask = batch["token_mask"], batch["obj_mask"]
+    close(out.log_weights.exp().sum(-1), torch.ones(3))
+    close(out.subject_attn.sum(-1), torch.ones(3))
+    close(out.object_attn.sum(-1), torch.ones(3, config.num_slots))
+    close(out.relation_attn.sum(-1), torch.ones(3, config.num_slots))
+    close(out.object_belief.sum(-1), torch.ones(3, config.num_slots))
+    assert (out.subject_attn[~mask] == 0).all() and (out.relation_attn.transpose(1, 2)[~mask] == 0).all()
+    assert (out.object_belief.transpose(1, 2)[~obj_mask] == 0).all() and (out.subject_belief[~obj_mask] == 0).all()
+    assert out.particles.abs().max() < 1
+
+
+# ---- masks: padding never leaks ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("object_attention", ["slot", "mha"])
+def test_padding_does_not_change_the_parser(object_attention):
+    config = small_config(object_attention=object_attention)
+    one, two = padded_pair(config)
+    parser = SoftParser(config).eval()
+    a, b = parser(*parser_inputs(one)), parser(*parser_inputs(two))
+    n = one["token_mask"].shape[1]
+    close(a.subject_attn, b.subject_attn[:1, :n])
+    close(a.object_attn, b.object_attn[:1, :, :n])
+    close(a.relation_attn, b.relation_attn[:1, :, :n])
+    for field in ("subject_emb", "object_emb", "relation_emb", "recovery_loss"):
+        close(getattr(a, field), getattr(b, field)[:1])
+    assert (b.object_attn[0, :, n:] == 0).all()
+
+
+def test_padding_does_not_change_grounding_or_particles():
+    config = small_config(particles=False)  # K = 1: the deterministic mean-field path
+    one, two = padded_pair(config)
+    n_obj = one["obj_mask"].shape[1]
+    grounding, gnn = Grounding(config), ParticleGNN(config)
+    rel = torch.randn(2, config.num_slots, config.word_dim)
+    phrases = torch.randn(2, config.num_slots, config.word_dim)
+    la, ba = grounding(phrases[:1], one["obj_feat"], one["obj_mask"])
+    lb, bb = grounding(phrases, two["obj_feat"], two["obj_mask"])
+    close(ba, bb[:1, :, :n_obj])
+    close(la, lb[:1, :, :n_obj])
+    assert (bb[0, :, n_obj:] == 0).all()
+    pa, wa = gnn(rel[:1], ba, one["obj_pos"], one["obj_box"], one["obj_mask"], 1.0)
+    two["obj_pos"][0, n_obj:] = 50.0  # padded objects' positions must not matter
+    pb, wb = gnn(rel, bb, two["obj_pos"], two["obj_box"], two["obj_mask"], 1.0)
+    close(pa, pb[:1])
+    close(wa, wb[:1])
+
+
+def test_padded_objects_are_never_observed_by_particles(config):
+    # Sampled observations: padded objects have zero proposal mass, whatever their belief says.
+    example = make_example(config, seed=4, n_tokens=6, n_objects=3)
+    one = collate([example])
+    padded = collate([example, make_example(config, seed=5, n_tokens=6, n_objects=7)])
+    padded = {k: v[:1] if k not in ("edge_index", "edge_type") else v for k, v in padded.items()}
+    padded["obj_pos"][0, 3:] = 50.0
+    gnn = ParticleGNN(config).eval()
+    rel = torch.randn(1, config.num_slots, config.word_dim)
+    belief = torch.softmax(torch.randn(1, config.num_slots, 7), dim=-1)
+    h0 = 0.2 * torch.randn(1, config.num_slots + 1, config.num_particles, config.particle_dim)
+    masked = belief[..., :3] / belief[..., :3].sum(-1, keepdim=True)
+    pa, wa = gnn(
+        rel, masked, one["obj_pos"], one["obj_box"], one["obj_mask"], 0.5, torch.Generator().manual_seed(0), h0
+    )
+    padded_belief = torch.cat([masked, torch.zeros(1, config.num_slots, 4)], dim=-1)
+    args = (padded["obj_pos"], padded["obj_box"], padded["obj_mask"])
+    pb, wb = gnn(rel, padded_belief, *args, 0.5, torch.Generator().manual_seed(0), h0)
+    close(pa, pb)
+    close(wa, wb)
+
+
+@pytest.mark.parametrize("vision_encoder", ["crop_cnn", "clip"])
+def test_padding_does_not_change_the_model(vision_encoder):
+    # K = 1 makes the whole forward deterministic in eval mode, so every output is comparable.
+    config = small_config(vision_encoder=vision_encoder, particles=False)
+    one, two = padded_pair(config)
+    two["obj_crops"][0, 3:] = torch.rand_like(two["obj_crops"][0, 3:])  # garbage in padded crops
+    two["obj_feat"][0, 3:] = 1e3
+    model = ParagonModel(config).eval()
+    a, b = model(one), model(two)
+    L, n_obj = one["token_mask"].shape[1], one["obj_mask"].shape[1]
+    close(a.particles, b.particles[:1])
+    close(a.log_weights, b.log_weights[:1])
+    close(a.subject_attn, b.subject_attn[:1, :L])
+    close(a.relation_attn, b.relation_attn[:1, :, :L])
+    close(a.object_belief, b.object_belief[:1, :, :n_obj])
+    close(a.subject_belief, b.subject_belief[:1, :n_obj])
+    close(a.recovery_loss, b.recovery_loss[:1])
+
+
+# ---- determinism ---------------------------------------------------------------------------------
+
+
+def test_determinism_under_a_seed(config, batch):
+    def run(seed):
+        torch.manual_seed(0)
+        model = ParagonModel(config).train()
+        torch.manual_seed(seed)
+        return model(batch)
+
+    a, b, c = run(1), run(1), run(2)
+    assert torch.equal(a.particles, b.particles) and torch.equal(a.log_weights, b.log_weights)
+    assert not torch.equal(a.particles, c.particles)
+    torch.manual_seed(0)
+    model = ParagonModel(config)
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    assert torch.equal(model(batch, generator=g1).particles, model(batch, generator=g2).particles)
+
+
+# ---- soft resampling and gradients ---------------------------------------------------------
+
+
+def test_soft_resampling_weights_and_gradients():
+    log_w = torch.log_softmax(torch.randn(4, 16), dim=-1).requires_grad_()
+    g = torch.Generator().manual_seed(0)
+    ancestors, new = soft_resample(log_w, 0.5, g)
+    assert ancestors.shape == (4, 16) and ancestors.dtype == torch.long
+    w, q = log_w.exp(), 0.5 * log_w.exp() + 0.5 / 16
+    expected = torch.log_softmax((w / q).log().gather(1, ancestors), dim=-1)
+    close(new, expected)
+    (new * torch.randn(4, 16)).sum().backward()
+    assert log_w.grad.abs().sum() > 0  # alpha < 1: the new weights depend on the old ones
+    _, hard = soft_resample(log_w, 1.0, g)
+    close(hard, torch.full((4, 16), -math.log(16)))  # alpha = 1: plain resampling, uniform weights
+
+
+def test_gradients_flow_through_soft_resampling(config, batch):
+    gnn = ParticleGNN(config)
+    B, V, K, D = 3, config.num_slots + 1, config.num_particles, config.particle_dim
+    n_obj = batch["obj_mask"].shape[1]
+    args = (batch["obj_pos"], batch["obj_box"], batch["obj_mask"])
+
+    def grads(alpha, weights_only):
+        rel = torch.randn(B, config.num_slots, config.word_dim, requires_grad=True)
+        h0 = (0.2 * torch.randn(B, V, K, D)).requires_grad_()
+        belief = torch.softmax(torch.randn(B, config.num_slots, n_obj), dim=-1).requires_grad_()
+        particles, log_w = gnn(rel, belief, *args, alpha=alpha, generator=torch.Generator().manual_seed(0), h0=h0)
+        loss = (
+            (log_w * torch.arange(K)).sum()
+            if weights_only
+            else mixture_nll(particles, log_w, batch["target_pos"], 0.12).sum()
+        )
+        loss.backward()
+        return rel.grad.abs().sum(), h0.grad.abs().sum(), belief.grad.abs().sum()
+
+    rel_grad, h_grad, belief_grad = grads(0.5, weights_only=False)
+    assert rel_grad > 0 and h_grad > 0 and belief_grad > 0
+    rel_grad, _, belief_grad = grads(0.5, weights_only=True)
+    assert rel_grad > 0 and belief_grad > 0  # through w / q and the observations' importance weights
+    rel_grad, _, belief_grad = grads(1.0, weights_only=True)
+    assert rel_grad == 0 and belief_grad == 0  # hard resampling: the final weights carry no gradient
+
+
+# ---- ablations -----------------------------------------------------------------------------------
+
+
+def test_no_particles_is_one_deterministic_particle(config, batch):
+    model = ParagonModel(config.replace(particles=False)).eval()
+    torch.manual_seed(0)
+    a = model(batch, alpha=0.5)
+    torch.manual_seed(1)
+    b = model(batch, alpha=0.5)
+    assert a.particles.shape == (3, 1, 2) and (a.log_weights == 0).all()
+    assert torch.equal(a.particles, b.particles)  # zero init, nothing to resample
+    particles = ParagonModel(config).eval()
+    torch.manual_seed(0)
+    c = particles(batch)
+    torch.manual_seed(1)
+    assert not torch.equal(c.particles, particles(batch).particles)
+
+
+def test_resampling_switch(config, batch, monkeypatch):
+    import paragon.modeling_paragon as modeling
+
+    calls = []
+
+    def counting(*args):
+        calls.append(1)
+        return soft_resample(*args)
+
+    monkeypatch.setattr(modeling, "soft_resample", counting)
+    torch.manual_seed(0)
+    with_resampling = ParagonModel(config).eval()
+    torch.manual_seed(0)
+    without = ParagonModel(config.replace(resampling=False)).eval()
+    a = with_resampling(batch)
+    assert len(calls) == config.gnn_iters
+    close(a.log_weights, torch.full_like(a.log_weights, -math.log(config.num_particles)))  # alpha_eval = 1
+    b = without(batch)
+    assert len(calls) == config.gnn_iters
+    assert b.log_weights.std(dim=-1).min() > 0
+
+
+def test_no_soft_parsing_uses_one_sentence_embedding(config, batch):
+    model = ParagonModel(config.replace(soft_parsing=False))
+    assert model.parser is None
+    out = model(batch, alpha=0.5)
+    mask = batch["token_mask"]
+    uniform = mask / mask.sum(-1, keepdim=True)
+    close(out.subject_attn, uniform)
+    close(out.relation_attn, uniform[:, None].expand_as(out.relation_attn))
+    assert (out.recovery_loss == 0).all()
+    close(out.object_belief, out.subject_belief[:, None].expand_as(out.object_belief))  # same phrase
+    full = sum(p.numel() for p in ParagonModel(config).parameters())
+    assert sum(p.numel() for p in model.parameters()) < full
+
+
+def test_alpha_defaults_follow_the_mode(config, batch, monkeypatch):
+    seen = []
+    original = ParticleGNN.forward
+
+    def spy(self, *args, **kwargs):
+        seen.append(args[5])
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(ParticleGNN, "forward", spy)
+    model = ParagonModel(config)
+    model.train()(batch)
+    model.eval()(batch)
+    model(batch, alpha=0.3)
+    assert seen == [0.5, 1.0, 0.3]
+
+
+def test_a_few_steps_fit_a_batch(config):
+    torch.manual_seed(0)
+    config = config.replace(subject_supervision=True)
+    batch = make_batch(config, batch_size=4, seed=3)
+    model = ParagonModel(config)
+    optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss, parts = paragon_loss(model(batch), batch, config)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(parts["loss"].item())
+    assert set(parts) == {"nll", "recovery", "subject", "loss"}
+    assert sum(losses[-5:]) < 0.5 * sum(losses[:5])
+
+
+def test_masked_softmax_of_an_empty_row_is_zero():
+    out = masked_softmax(torch.randn(2, 3), torch.tensor([[True, False, True], [False, False, False]]))
+    close(out[0].sum(), torch.tensor(1.0))
+    assert (out[1] == 0).all() and out[0, 1] == 0

@@ -1,0 +1,172 @@
+"""Recipes, batched training, checkpoints, the training log and resumption."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from finetune import recipes
+from paragon.training import (
+    Recipe,
+    TrainConfig,
+    batch_indices,
+    load_checkpoint,
+    load_recipe,
+    recipe_path,
+    resolve_checkpoint,
+    train,
+)
+from paragon_data.workspace import Workspace
+from tests.paragon.workspaces import copy_workspace, generated_source, tiny_clip_dir, tiny_recipe
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny models run faster on one thread than on two contended ones."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
+    base = tmp_path_factory.getbasetemp()
+    return copy_workspace(generated_source(base), tmp_path_factory.mktemp("training") / "ws")
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_clip_dir(tmp_path_factory.getbasetemp())
+
+
+def test_shipped_recipes_load_by_name_and_path() -> None:
+    names = sorted(p.name for p in recipes().iterdir() if p.name.endswith(".toml"))
+    assert {"pretrain.toml", "pretrain_gpu.toml"} <= set(names)
+    cpu = load_recipe("pretrain")
+    config = cpu.model_config()
+    assert (config.num_particles, config.gnn_iters, config.particle_dim) == (32, 8, 128)
+    assert cpu.train.device == "cpu" and cpu.data.split == "train" and cpu.data.source == "template"
+    gpu = load_recipe("pretrain_gpu.toml")
+    assert (gpu.model_config().num_particles, gpu.model_config().gnn_iters, gpu.train.device) == (100, 16, "cuda")
+    assert load_recipe(str(recipe_path("pretrain"))) == cpu
+    changed = load_recipe("pretrain", ["train.lr=0.01", "model.num_particles=4", "data.limit=10"])
+    assert changed.train.lr == 0.01 and changed.model_config().num_particles == 4 and changed.data.limit == 10
+    assert cpu.with_overrides(max_steps=7, device="cuda").train.max_steps == 7
+    with pytest.raises(ValueError, match="no recipe"):
+        load_recipe("nonexistent")
+    with pytest.raises(ValueError, match="unknown key"):
+        load_recipe("pretrain", ["train.learning_rate=1"])
+    with pytest.raises(ValueError, match="num_particles"):
+        load_recipe("pretrain", ["model.num_particles=0"])
+
+
+def test_recipe_identity_ignores_bookkeeping_only() -> None:
+    recipe = Recipe(name="r")
+    selection = recipe.data.selection()
+    same = recipe.with_overrides(max_steps=5, device="cuda", log_every=3)
+    assert recipe.identity(None, selection) == same.identity(None, selection)
+    assert recipe.identity(None, selection) != recipe.with_overrides(lr=0.5).identity(None, selection)
+    assert recipe.identity(None, selection) != recipe.identity("checkpoints/x/best.pt", selection)
+
+
+def test_schedule_and_batch_order_are_deterministic() -> None:
+    cfg = TrainConfig(max_steps=100, lr=1.0, warmup_steps=10, schedule="cosine", min_lr_ratio=0.1)
+    assert cfg.lr_at(0) == pytest.approx(0.1) and cfg.lr_at(9) == pytest.approx(1.0)
+    assert cfg.lr_at(100) == pytest.approx(0.1) and cfg.lr_at(50) < cfg.lr_at(20)
+    steps = [batch_indices(10, 4, s, seed=3) for s in range(5)]
+    assert np.array_equal(steps[2], batch_indices(10, 4, 2, seed=3))
+    first_epoch = np.concatenate(steps)[:10]
+    assert sorted(first_epoch.tolist()) == list(range(10))  # an epoch visits every example once
+
+
+def test_three_steps_checkpoint_log_and_resume(ws: Workspace, clip: Path) -> None:
+    recipe = tiny_recipe(clip, name="tiny3")
+    result = train(ws, recipe, progress=False)
+    assert (result.start_step, result.step) == (0, 3)
+    ckpt = torch.load(result.checkpoint, weights_only=False)
+    assert ckpt["step"] == 3 and ckpt["run_id"] == result.run_id
+    assert ckpt["recipe"] == recipe.to_dict() and ckpt["recipe"]["train"]["max_steps"] == 3
+    assert ckpt["model_config"]["num_particles"] == 8 and "clip-text" in ckpt["encoder_id"]
+    assert ckpt["data_selection"]["split"] == "train" and ckpt["data_selection"]["source"] == "template"
+    assert {"model_state", "optimizer_state", "rng"} <= set(ckpt)
+    with ws.connect(read_only=True) as con:
+        steps = [
+            r[0]
+            for r in con.execute(
+                "SELECT step FROM training_log WHERE run_id = ? ORDER BY step", [result.run_id]
+            ).fetchall()
+        ]
+        run = con.execute(
+            "SELECT kind, status, last_step, recipe->>'$.name' FROM training_runs WHERE run_id = ?", [result.run_id]
+        ).fetchone()
+        saved = con.execute("SELECT step FROM checkpoints WHERE run_id = ? ORDER BY step", [result.run_id]).fetchall()
+        parts = con.execute(
+            "SELECT parts->>'$.nll', lr, samples_per_s FROM training_log WHERE run_id = ?", [result.run_id]
+        ).fetchone()
+    assert steps == [1, 2, 3] and run == ("train", "finished", 3, "tiny3") and saved == [(2,), (3,)]
+    assert float(parts[0]) > 0 and parts[1] > 0 and parts[2] > 0
+
+    with pytest.raises(ValueError, match="--resume"):
+        train(ws, recipe, progress=False)
+    resumed = train(ws, recipe.with_overrides(max_steps=5), resume=True, progress=False)
+    assert resumed.run_id == result.run_id and (resumed.start_step, resumed.step) == (3, 5)
+    with ws.connect(read_only=True) as con:
+        steps = [
+            r[0]
+            for r in con.execute(
+                "SELECT step FROM training_log WHERE run_id = ? ORDER BY step", [result.run_id]
+            ).fetchall()
+        ]
+    assert steps == [1, 2, 3, 4, 5]
+    assert resolve_checkpoint(ws, result.run_id).name == "step-00000005.pt"
+    assert load_checkpoint(resolve_checkpoint(ws, f"{result.run_id}/last")).step == 5
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_an_interrupted_run_resumes_to_the_same_weights(ws: Workspace, clip: Path) -> None:
+    recipe = tiny_recipe(clip, name="tinycrash", max_steps=5, checkpoint_every=3, warmup_steps=2)
+
+    def crash(step: int, parts: dict[str, float]) -> None:
+        if step == 4:  # after the step-3 checkpoint, before step 4's
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        train(ws, recipe, progress=False, on_log=crash)
+    resumed = train(ws, recipe, resume=True, progress=False)
+    assert (resumed.start_step, resumed.step) == (3, 5)
+    straight = train(ws, recipe, run_name="tinycrash-straight", progress=False)
+    a = load_checkpoint(resumed.checkpoint).model.state_dict()
+    b = load_checkpoint(straight.checkpoint).model.state_dict()
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+
+
+def test_validation_keeps_the_best_checkpoint_and_can_stop_early(ws: Workspace, clip: Path) -> None:
+    recipe = tiny_recipe(clip, name="tinyval", max_steps=6, eval_every=1, patience=1, checkpoint_every=10)
+    recipe = Recipe(name=recipe.name, data=type(recipe.data)(val_fraction=0.3), train=recipe.train, model=recipe.model)
+    result = train(ws, recipe, progress=False)
+    assert (result.run_dir / "best.pt").is_file() and result.best_val is not None
+    with ws.connect(read_only=True) as con:
+        val = con.execute(
+            "SELECT count(*) FROM training_log WHERE run_id = ? AND phase = 'val'", [result.run_id]
+        ).fetchone()[0]
+        status = con.execute("SELECT status FROM training_runs WHERE run_id = ?", [result.run_id]).fetchone()[0]
+    assert val == result.step and status == ("stopped_early" if result.stopped_early else "finished")
+    assert resolve_checkpoint(ws, result.run_id).name == "best.pt"
+
+
+def test_fine_tuning_starts_from_a_parent_and_records_it(ws: Workspace, clip: Path) -> None:
+    parent = train(ws, tiny_recipe(clip, name="tinyparent", max_steps=2), progress=False)
+    child = train(ws, tiny_recipe(clip, name="tinychild", max_steps=1), parent=parent.checkpoint, progress=False)
+    with ws.connect(read_only=True) as con:
+        kind, parent_ckpt = con.execute(
+            "SELECT kind, parent_checkpoint FROM training_runs WHERE run_id = ?", [child.run_id]
+        ).fetchone()
+    assert kind == "finetune" and parent_ckpt == ws.relative(parent.checkpoint)
+    assert torch.load(child.checkpoint, weights_only=False)["parent_checkpoint"] == parent_ckpt

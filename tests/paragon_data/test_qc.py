@@ -1,0 +1,255 @@
+"""QC: every rule with a passing and a failing answer, worker statistics, decisions, re-runs, CLI."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from datetime import datetime, timedelta
+
+import pytest
+from typer.testing import CliRunner
+
+from paragon_data.cli import app
+from paragon_data.config import QC_RULES, ConfigError, QCConfig
+from paragon_data.ingest.load import ingest_file
+from paragon_data.qc import ENGLISH_WORDS, run_qc, target_terms, write_decisions
+from tests.paragon_data.ingest.helpers import (
+    EXAMPLE_TEXT,
+    Assignment,
+    good_assignments,
+    results_csv,
+    seed_workspace,
+    write,
+)
+
+GOOD = "Put the green block behind the silver can."  # task 2: green block, behind, silver can
+LONG = " ".join(["Put the green block behind the silver can and"] * 9) + " stop."
+
+# rule -> (failing answer, passing answer), each (task index, text, seconds). Task 0 is gold (red mug, left, blue bowl).
+CASES = {
+    "empty": ((2, " {} ", 20.0), (2, GOOD, 20.0)),
+    "too_short": ((2, "Move block.", 20.0), (2, "Move the block behind the can.", 20.0)),
+    "too_long": ((2, LONG, 20.0), (2, GOOD, 20.0)),
+    "not_english": ((2, "asdf qwer zxcv uiop hjkl block", 20.0), (2, "pls move teh green blok behind teh can", 20.0)),
+    "missing_target": ((2, "Put it behind the silver can please.", 20.0), (2, "Put the cube behind the tin.", 20.0)),
+    "mentions_unseen": ((2, "Put the green block where it is in the second picture.", 20.0), (2, GOOD, 20.0)),
+    "copy_of_example": ((2, EXAMPLE_TEXT, 20.0), (2, "Put the green block behind the can, left of nothing.", 20.0)),
+    "too_fast": ((2, GOOD, 1.5), (2, GOOD, 12.0)),
+    "failed_gold": (
+        (0, "Put the red mug to the right of the blue bowl.", 20.0),
+        (0, "Put the mug left of the bowl.", 20.0),
+    ),
+}
+
+
+@pytest.fixture
+def ws(make_workspace):
+    workspace = make_workspace()
+    seed_workspace(workspace)
+    return workspace
+
+
+def load(workspace, tmp_path, assignments, name="r.csv"):
+    with workspace.connect() as con:
+        return ingest_file(con, write(tmp_path / name, results_csv(assignments)), root=workspace.root)
+
+
+def flags_of(workspace) -> dict[str, dict[str, str]]:
+    with workspace.connect(read_only=True) as con:
+        rows = con.execute("SELECT answer_id, rule, reason FROM qc_flags").fetchall()
+    out: dict[str, dict[str, str]] = {}
+    for answer, rule, reason in rows:
+        out.setdefault(answer, {})[rule] = reason
+    return out
+
+
+def decisions_of(workspace) -> dict[str, tuple[str, str]]:
+    with workspace.connect(read_only=True) as con:
+        return {
+            r[0]: (r[1], r[2])
+            for r in con.execute("SELECT assignment_id, decision, reasons FROM qc_decisions").fetchall()
+        }
+
+
+@pytest.mark.parametrize("rule", sorted(CASES))
+def test_each_rule_fails_and_passes(ws, tmp_path, rule) -> None:
+    bad, good = CASES[rule]
+    hit = 1
+    load(ws, tmp_path, [Assignment("FAIL", "W1", hit, [bad]), Assignment("PASS", "W2", hit, [good])])
+    run_qc(ws, QCConfig())
+    flags = flags_of(ws)
+    assert rule in flags.get("FAIL-1", {}), flags
+    assert rule not in flags.get("PASS-1", {}), flags
+    assert flags["FAIL-1"][rule]  # a readable reason
+
+
+def test_duplicate_and_near_duplicate(ws, tmp_path) -> None:
+    t0 = datetime(2026, 3, 1, 12, 0, 0)
+    same = "Put the green block behind the silver can."
+    rows = [
+        # One worker pastes the same text into a task it cannot describe (task 0: the red mug).
+        Assignment("D1", "W1", 1, [(2, same, 20.0), (0, same, 20.0)], submit=t0),
+        # Another worker nearly copies a third worker's answer for the same task.
+        Assignment("N1", "W3", 1, [(1, "Please put the yellow duck right next to the white plate now", 20.0)],
+                   submit=t0 + timedelta(minutes=1)),
+        Assignment("N2", "W4", 1, [(1, "Please put the yellow duck right next to the white plate, now!!", 20.0)],
+                   submit=t0 + timedelta(minutes=2)),
+        Assignment("N3", "W5", 1, [(1, "Move the yellow duck so it sits beside the plate", 20.0)],
+                   submit=t0 + timedelta(minutes=3)),
+    ]  # fmt: skip
+    load(ws, tmp_path, rows)
+    run_qc(ws, QCConfig())
+    flags = flags_of(ws)
+    assert "duplicate" not in flags.get("D1-1", {}) and "duplicate" in flags["D1-2"]
+    # N2 copies N1 up to punctuation: the same normalised text by another worker (11 words)
+    assert "duplicate" in flags["N2-1"] and "duplicate" not in flags.get("N1-1", {})
+    assert "near_duplicate" not in flags.get("N3-1", {})
+    # A near copy (one word changed) of another worker's answer for the same task
+    load(
+        ws,
+        tmp_path,
+        [
+            Assignment(
+                "N4",
+                "W6",
+                1,
+                [(1, "Please put the yellow duck right next to the white plates now", 20.0)],
+                submit=t0 + timedelta(minutes=4),
+            )
+        ],  # fmt: skip
+        name="r2.csv",
+    )
+    run_qc(ws, QCConfig())
+    assert "near_duplicate" in flags_of(ws)["N4-1"]
+
+
+def test_target_terms_use_the_catalog() -> None:
+    terms = target_terms("teddy bear", "silver")
+    assert {"teddy", "bear", "bears", "silver", "grey", "gray", "metallic"} <= set(terms)
+    assert "coffee" not in target_terms("mug", "red") and "mug" in target_terms("mug", "red")
+    assert {"left", "put", "mug", "teal"} <= ENGLISH_WORDS
+
+
+def test_flagged_worker_sends_other_answers_to_review(ws, tmp_path) -> None:
+    bad = [Assignment(f"B{h}", "WBAD", h, [(3 * (h - 1) + k, "asdf qwer zxcv", 2.0) for k in range(3)]) for h in (1, 2)]
+    bad.append(Assignment("B3", "WBAD", 3, [(6, "Move the red mug so it sits left of the bowl.", 30.0)]))
+    load(ws, tmp_path, good_assignments(workers=("W1",)) + bad)
+    result = run_qc(ws, QCConfig())
+    with ws.connect(read_only=True) as con:
+        worker = con.execute(
+            "SELECT flagged, flag_reasons, n_answers FROM qc_workers WHERE worker_id = 'WBAD'"
+        ).fetchone()
+        good_worker = con.execute("SELECT flagged FROM qc_workers WHERE worker_id = 'W1'").fetchone()[0]
+        answer = con.execute("SELECT decision, reasons FROM qc_answer_decisions WHERE answer_id = 'B3-1'").fetchone()
+    assert worker[0] and "failure rate" in worker[1] and worker[2] == 7
+    assert not good_worker
+    assert answer[0] == "review" and "worker flagged" in answer[1]
+    decisions = decisions_of(ws)
+    assert decisions["B1"][0] == "reject" and "3 of 3 answers rejected" in decisions["B1"][1]
+    assert decisions["B3"][0] == "review"
+    assert {a.assignment_id: decisions[a.assignment_id] for a in good_assignments(workers=("W1",))} == {
+        a.assignment_id: ("approve", "") for a in good_assignments(workers=("W1",))
+    }
+    assert result.n_workers_flagged == 1
+
+
+def test_every_assignment_gets_a_decision_and_reruns_replace_them(ws, tmp_path) -> None:
+    load(ws, tmp_path, good_assignments() + [Assignment("S1", "W7", 2, [(3, "Put bear front", 20.0)])])
+    first = run_qc(ws, QCConfig())
+    assert decisions_of(ws)["S1"] == ("reject", decisions_of(ws)["S1"][1])
+    # Loosen too_short: S1 now passes; the decisions are replaced, the history keeps both runs.
+    second = run_qc(ws, dataclasses.replace(QCConfig(), min_words=3))
+    assert second.run_id == first.run_id + 1
+    assert decisions_of(ws)["S1"][0] == "approve"
+    with ws.connect(read_only=True) as con:
+        history = con.execute(
+            "SELECT run_id, decision FROM qc_decision_history WHERE assignment_id = 'S1' ORDER BY run_id"
+        ).fetchall()
+        n_assignments = con.execute("SELECT count(*) FROM assignments").fetchone()[0]
+        n_decided = con.execute(
+            "SELECT count(*) FROM qc_decisions WHERE decision IN ('approve', 'reject', 'review')"
+        ).fetchone()[0]
+        runs = con.execute("SELECT count(*) FROM qc_runs").fetchone()[0]
+    assert history == [(first.run_id, "reject"), (second.run_id, "approve")]
+    assert n_assignments == n_decided and runs == 2
+
+
+def test_rules_can_be_turned_off_or_moved(ws, tmp_path) -> None:
+    load(ws, tmp_path, [Assignment("X1", "W1", 1, [(2, "Move block.", 20.0)])])
+    config = QCConfig(reject_rules=["empty"], review_rules=["too_short"])
+    run_qc(ws, config)
+    assert decisions_of(ws)["X1"][0] == "review"
+    run_qc(ws, QCConfig(reject_rules=[], review_rules=[]))
+    assert decisions_of(ws)["X1"][0] == "approve"
+    with pytest.raises(ConfigError, match="unknown rule"):
+        QCConfig(reject_rules=["nope"])
+    with pytest.raises(ConfigError, match="both"):
+        QCConfig(reject_rules=["empty"], review_rules=["empty"])
+    assert set(QCConfig().active_rules) == set(QC_RULES)
+
+
+def test_overrides_win_and_decisions_file_has_mturk_format(ws, tmp_path) -> None:
+    rows = good_assignments(n_hits=1) + [Assignment("R1", "W3", 1, [(0, "", 20.0), (1, "", 20.0), (2, "", 20.0)])]
+    load(ws, tmp_path, rows)
+    run_qc(ws, QCConfig())
+    runner = CliRunner()
+    out = tmp_path / "upload.csv"
+    result = runner.invoke(app, ["decisions", "-w", str(ws.root), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    with open(out, encoding="utf-8", newline="") as handle:
+        records = list(csv.DictReader(handle))
+    header = list(records[0])
+    assert header[:2] == ["HITId", "HITTypeId"] and header[-2:] == ["Approve", "Reject"]
+    by_id = {r["AssignmentId"]: r for r in records}
+    assert by_id["A0001"]["Approve"] == "x" and by_id["A0001"]["Reject"] == ""
+    assert by_id["R1"]["Approve"] == "" and "empty answer" in by_id["R1"]["Reject"]
+    assert by_id["R1"]["Answer.taskAnswers"].startswith("[{")
+    plain = list(csv.DictReader(open(out.with_name("upload.plain.csv"), encoding="utf-8")))
+    assert {r["assignment_id"]: r["decision"] for r in plain}["R1"] == "reject"
+    # A person approves R1: the next qc run keeps that decision.
+    result = runner.invoke(app, ["decisions", "-w", str(ws.root), "--set", "R1=approve:checked by hand"])
+    assert result.exit_code == 0, result.output
+    run_qc(ws, QCConfig())
+    assert decisions_of(ws)["R1"] == ("approve", "decided by a person: checked by hand")
+    bad = runner.invoke(app, ["decisions", "-w", str(ws.root), "--set", "NOPE=approve"])
+    assert bad.exit_code == 2 and "no assignment" in bad.output
+    written = write_decisions(ws, tmp_path / "all.csv", include_decided=True)
+    assert written["assignments"] == 3
+
+
+def test_assignment_without_mappable_answers_is_reviewed(ws, tmp_path) -> None:
+    from pathlib import Path
+
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "ingest" / "real_batch_results_transcribe_2015.csv"
+    with ws.connect() as con:
+        ingest_file(con, fixture)
+    run_qc(ws, QCConfig())
+    decisions = decisions_of(ws)
+    assert len(decisions) == 6
+    assert all(d == "review" and "no answer could be mapped" in r for d, r in decisions.values())
+
+
+def test_model_check_is_a_review_signal(ws, tmp_path) -> None:
+    load(ws, tmp_path, good_assignments(n_hits=1, workers=("W1",)))
+
+    def fake_model(workspace, checkpoint, answers):
+        return {answer_id: (0.1 if answer_id.endswith("-2") else 0.9) for answer_id, _, _ in answers}
+
+    result = run_qc(ws, QCConfig(), model_checkpoint="fake.pt", model_check=fake_model)
+    assert result.flags["model_check"] == 1
+    with ws.connect(read_only=True) as con:
+        checks = con.execute("SELECT count(*), count(*) FILTER (WHERE NOT satisfied) FROM qc_model_checks").fetchone()
+        decision = con.execute("SELECT decision FROM qc_answer_decisions WHERE answer_id = 'A0001-2'").fetchone()[0]
+    assert checks == (3, 1) and decision == "review"  # never a rejection
+
+
+def test_cli_qc_and_workers(ws, tmp_path) -> None:
+    load(ws, tmp_path, good_assignments())
+    runner = CliRunner()
+    result = runner.invoke(app, ["qc", "-w", str(ws.root)])
+    assert result.exit_code == 0, result.output
+    assert "8 assignments: 8 approve" in result.output
+    result = runner.invoke(app, ["workers", "-w", str(ws.root)])
+    assert result.exit_code == 0 and "W1" in result.output and "W2" in result.output
+    missing = runner.invoke(app, ["qc", "-w", str(ws.root), "--with-model", "no-such-checkpoint"])
+    assert missing.exit_code == 2 and "Traceback" not in missing.output
