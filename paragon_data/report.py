@@ -489,7 +489,7 @@ def data_summary(workspace: Workspace, con: Any) -> dict[str, Any]:
     }
     if _table_exists(con, "qc_runs"):
         row = con.execute(
-            "SELECT run_id, CAST(started_at AS VARCHAR), n_answers, n_assignments, n_approve, n_reject, n_review, "
+            "SELECT run_id, strftime(started_at, '%Y-%m-%d %H:%M:%S'), n_answers, n_assignments, n_approve, n_reject, n_review, "
             "n_workers_flagged FROM qc_runs ORDER BY run_id DESC LIMIT 1"
         ).fetchone()
         if row:
