@@ -3,7 +3,8 @@
 Usage: python benchmarks/model_forward.py [--batch-size 32] [--threads 2] [--steps 6] [--warmup 2]
 Prints one JSON object: for the CPU-sized config (K=32, T=8, D=128) and the paper's (K=100,
 T=16, D=128), with the crop CNN trained in the model (the offline default) and with cached
-frozen crop features, the median step time and samples per second. Batches are fabricated with
+frozen crop features, the median step time and samples per second; also the machine's matmul
+speed before and after, and its load, since a shared machine's numbers vary severalfold. Batches are fabricated with
 the interface's shapes: 16 tokens (MiniLM's 384-d vectors), 8 objects, 32 px crops.
 """
 
@@ -83,6 +84,17 @@ def measure(config: ParagonConfig, batch: dict, steps: int, warmup: int) -> dict
     }
 
 
+def matmul_gflops(seconds: float = 1.0) -> float:
+    """This machine's speed right now on a (5120, 128) x (128, 128) matmul, the GNN's typical
+    shape: read the samples/s against it when the machine is shared."""
+    x, w = torch.randn(5120, 128), torch.randn(128, 128)
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        x @ w
+        count += 1
+    return round(2 * 5120 * 128 * 128 * count / (time.perf_counter() - start) / 1e9, 1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch-size", type=int, default=32)
@@ -94,6 +106,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     results = {}
+    gflops_before = matmul_gflops()
     for name, overrides in SETTINGS.items():
         for vision in ("crop_cnn", "cached"):
             config = ParagonConfig(**overrides, vision_encoder="crop_cnn" if vision == "crop_cnn" else "clip")
@@ -112,6 +125,8 @@ def main() -> None:
                 "torch": torch.__version__,
                 "machine": platform.machine(),
                 "cpu_count": os.cpu_count(),
+                "load_average": [round(x, 2) for x in os.getloadavg()],
+                "matmul_gflops_before_after": [gflops_before, matmul_gflops()],
                 "results": results,
             },
             indent=2,

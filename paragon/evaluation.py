@@ -22,7 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Sequence
@@ -32,7 +32,15 @@ import pandas as pd
 import torch
 
 from paragon.cache import Encoders, attach_features
-from paragon.data import DataSelection, Example, collate, denormalise, examples_for, load_selection
+from paragon.data import (
+    DataSelection,
+    Example,
+    collate,
+    count_instructions,
+    denormalise,
+    examples_for,
+    load_selection,
+)
 from paragon.training import Checkpoint, load_checkpoint, resolve_checkpoint, seed_for, shard_name, workspace_path
 from paragon_data.programs import Program, success
 from paragon_data.workspace import Workspace
@@ -171,7 +179,10 @@ def prepared_examples(
 ) -> list[Example]:
     examples = load_selection(workspace, selection)
     if not examples:
-        raise ValueError(f"no examples for {selection.to_dict()} in {workspace.root}")
+        hint = ""
+        if selection.source == "human" and count_instructions(workspace, replace(selection, source="collected")):
+            hint = ": the human split holds only the simulated crowd's instructions (use --source collected)"
+        raise ValueError(f"no examples for {selection.to_dict()} in {workspace.root}{hint}")
     attach_features(examples, workspace, Encoders(checkpoint.config, device=device), shard_name(selection))
     return examples
 

@@ -349,13 +349,15 @@ class ParticleGNN(nn.Module):
 
     Observations: the paper's deepset message :math:`f_\phi(\sum_m b^n_m f_\text{pos}(y_m))` is
     the expectation of :math:`f_\phi(f_\text{pos}(y_m))` under the belief :math:`b^n`; here each
-    context particle carries one sample of it: object :math:`m_{n,k} \sim q_n = \alpha b^n +
-    (1 - \alpha)\,\mathcal{U}(\text{objects})`, observation :math:`o_{n,k} =
-    f_\phi(f_\text{pos}(y_{m_{n,k}}))`, importance weight :math:`b^n_{m}/q_{n,m}` in
-    :math:`\ell^0` (so beliefs get gradients for :math:`\alpha < 1`, as in soft resampling).
-    Referentially ambiguous phrases (two matching objects) thus give particles on both objects:
-    a per-node average cannot represent two modes. :math:`y_m` = (centre on the table, pixel
-    box). The target has no observation factor in the paper's CRF; a learned vector stands in.
+    context particle also carries one sample of it: object :math:`m_{n,k} \sim q_n = \alpha b^n +
+    (1 - \alpha)\,\mathcal{U}(\text{objects})` with importance weight :math:`b^n_{m}/q_{n,m}` in
+    :math:`\ell^0` (beliefs get gradients through it for :math:`\alpha < 1`, as in soft
+    resampling), and :math:`o_{n,k} = f_\phi(f_\text{pos}(y_{m_{n,k}})) +
+    f_\phi(\sum_m b^n_m f_\text{pos}(y_m))`. Referentially ambiguous phrases (two matching
+    objects) thus give particles on both objects: the per-node average alone cannot represent two
+    modes (measured: docs/model.md); the expectation term keeps the paper's dense gradient path
+    to the beliefs. :math:`y_m` = (centre on the table, pixel box). The target has no
+    observation factor in the paper's CRF; a learned vector stands in.
     With K = 1 (no particles) the observation is the paper's expectation and :math:`h^0 = 0`:
     the deterministic mean-field GNN.
 
@@ -374,7 +376,8 @@ class ParticleGNN(nn.Module):
 
     Shapes:
         relation_emb (B, N, Dw), object_belief (B, N, O), obj_pos (B, O, 2), obj_box (B, O, 4),
-        obj_mask (B, O) -> particles (B, K, 2), log_weights (B, K).
+        obj_mask (B, O) -> particles (B, K, 2), log_weights (B, K). ``h0`` (B, V, K, D) replaces
+        the random initial particles (tests use it); ``generator`` drives every random draw.
     """
 
     def __init__(self, config: ParagonConfig):
@@ -426,8 +429,8 @@ class ParticleGNN(nn.Module):
             log_ratio = (object_belief.clamp(min=tiny).log() - q.clamp(min=tiny).log()).reshape(B, N * n_obj)
             offsets = (torch.arange(N, device=picks.device) * n_obj).repeat_interleave(K)  # (N*K,)
             log_iw = log_ratio.gather(1, picks + offsets).reshape(B, N, K).sum(dim=1)  # (B, K)
-            context = self.obs(enc.gather(1, picks[..., None].expand(-1, -1, enc.shape[-1])))
-            context = context.reshape(B, N, K, -1)  # (B, N, K, D)
+            sampled = enc.gather(1, picks[..., None].expand(-1, -1, enc.shape[-1])).reshape(B, N, K, -1)
+            context = self.obs(sampled) + self.obs(object_belief @ enc)[:, :, None]  # (B, N, K, D)
         target = self.target_obs.expand(B, 1, K, -1)  # (B, 1, K, D)
         return torch.cat([target, context.expand(B, N, K, -1)], dim=1), torch.log_softmax(log_iw, dim=-1)
 

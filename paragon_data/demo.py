@@ -5,7 +5,7 @@ init -> generate -> make-hits -> simulate-workers -> ingest -> qc -> split -> tr
 ``OUT/ws``; the report is ``OUT/report.html`` (with ``report.json`` and ``report_metrics.csv``), and
 ``OUT/demo.json`` records the settings and each stage's wall time.
 
-The defaults (``DemoConfig``) fit a 2-core machine in a few minutes: 200 small scenes (320x240),
+The defaults (``DemoConfig``) fit a 2-core machine in a few minutes: 300 small scenes (320x240),
 one HIT batch over every task with three simulated workers per HIT, a small model (16 particles,
 4 GNN iterations) pretrained briefly on the templated instructions and fine-tuned on the
 simulated crowd's approved instructions (people and the simulated crowd: ``source = 'collected'``,
@@ -46,7 +46,7 @@ DEMO_MODEL: dict[str, Any] = {
 class DemoConfig:
     """Sizes of the demo; every field is a ``paragon-data demo`` option or fixed here."""
 
-    scenes: int = 200
+    scenes: int = 300
     width: int = 320
     height: int = 240
     generate_workers: int = 2
@@ -64,7 +64,7 @@ class DemoConfig:
     patience: int = 4
     repeats: int = 3
     seed: int = 0
-    threads: int = 0  # torch CPU threads (0 = torch's default)
+    threads: int = 1  # torch CPU threads; small models run faster on one than on two busy cores (0 = torch default)
     device: str = "cpu"
     model: dict[str, Any] = field(default_factory=lambda: dict(DEMO_MODEL))
     pretrain_recipe: str = "pretrain"
@@ -239,7 +239,10 @@ def _init(out: Path, state: dict[str, Any]) -> tuple[str, bool]:
 
 def _generate(ws: Workspace, config: DemoConfig) -> tuple[str, bool]:
     from paragon_data.config import with_overrides
-    from paragon_data.generate import run_generation
+    from paragon_data.native import native_output_to
+
+    with native_output_to(None):  # PyBullet prints its build time from C on import
+        from paragon_data.generate import run_generation
 
     gen = with_overrides(ws.config.generate, image_width=config.width, image_height=config.height, seed=config.seed)
     summary = run_generation(ws, gen, scenes=config.scenes, workers=config.generate_workers)

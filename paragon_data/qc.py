@@ -278,7 +278,7 @@ def run_qc(
         finally:
             for table in (
                 "qc_terms", "qc_examples", "qc_eval", "qc_rel_words", "qc_tokens", "qc_common", "qc_unseen",
-                "qc_example_words", "qc_words", "qc_word_n",
+                "qc_example_words", "qc_words", "qc_word_n", "qc_word_sets",
             ):  # fmt: skip
                 con.execute(f"DROP TABLE IF EXISTS temp.{table}")
     return QCResult(
@@ -358,16 +358,24 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
             LEFT JOIN qc_unseen u ON u.word = k.token
             LEFT JOIN qc_terms tt ON tt.kind = a.kind AND tt.colour = a.colour AND tt.term = k.token
             GROUP BY 1
+        ), gold_tokens AS (
+            SELECT k.answer_id, k.token FROM qc_tokens k JOIN a USING (answer_id) WHERE a.gold
+        ), rel_match AS (
+            -- which distinct words of gold answers count for which relation group; words of 4+
+            -- letters may carry one typo ("nest to", "rigth"). The edit distance runs once per
+            -- distinct (word, relation word), not once per answer.
+            SELECT DISTINCT t.token, w.relation, w.grp
+            FROM (SELECT DISTINCT token FROM gold_tokens) t JOIN qc_rel_words w
+              ON t.token = w.word OR (length(w.word) >= 4 AND length(t.token) >= 4
+                                      AND damerau_levenshtein(t.token, w.word) <= 1)
         ), rel AS (
-            -- words of 4+ letters may carry one typo ("nest to", "rigth")
-            SELECT answer_id, bool_and(hit) AS relation_ok FROM (
-                SELECT a.answer_id, w.grp, bool_or(k.token IS NOT NULL) AS hit
-                FROM a JOIN qc_rel_words w ON w.relation = a.relation
-                LEFT JOIN qc_tokens k ON k.answer_id = a.answer_id
-                     AND (k.token = w.word OR (length(w.word) >= 4 AND length(k.token) >= 4
-                                               AND damerau_levenshtein(k.token, w.word) <= 1))
-                WHERE a.gold
-                GROUP BY 1, 2)
+            -- every group of the relation must be matched by a word of the answer
+            SELECT g.answer_id, bool_and(h.answer_id IS NOT NULL) AS relation_ok
+            FROM (SELECT DISTINCT a.answer_id, a.relation, w.grp FROM a JOIN qc_rel_words w USING (relation)
+                  WHERE a.gold) g
+            LEFT JOIN (SELECT DISTINCT k.answer_id, m.relation, m.grp
+                       FROM gold_tokens k JOIN rel_match m USING (token)) h
+              ON h.answer_id = g.answer_id AND h.relation = g.relation AND h.grp = g.grp
             GROUP BY 1
         ), b AS (
             SELECT a.*, coalesce(tok.n_words, 0) AS n_words, coalesce(tok.n_common, 0) AS n_common,
@@ -425,6 +433,8 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
             ALTER TABLE qc_eval ADD COLUMN example_score DOUBLE;
             CREATE OR REPLACE TEMP TABLE qc_words AS SELECT DISTINCT answer_id, token FROM qc_tokens;
             CREATE OR REPLACE TEMP TABLE qc_word_n AS SELECT answer_id, count(*) AS n FROM qc_words GROUP BY 1;
+            CREATE OR REPLACE TEMP TABLE qc_word_sets AS
+                SELECT answer_id, list(token) AS words FROM qc_words GROUP BY 1;
             UPDATE qc_eval e SET near_of = m.other, near_score = m.score FROM (
                 WITH cand AS (
                     SELECT x.answer_id, y.answer_id AS other
@@ -433,14 +443,14 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                      AND (y.submit_time, y.answer_id) < (x.submit_time, x.answer_id)
                      AND x.norm <> '' AND y.norm <> '' AND x.norm <> y.norm
                 ), inter AS (
-                    SELECT c.answer_id, c.other, count(*) AS i
-                    FROM cand c JOIN qc_words a ON a.answer_id = c.answer_id
-                    JOIN qc_words b ON b.answer_id = c.other AND b.token = a.token
-                    GROUP BY 1, 2
+                    -- the two word sets intersected as lists: one row per candidate pair
+                    SELECT c.answer_id, c.other, len(list_intersect(a.words, b.words)) AS i,
+                           len(a.words) AS na, len(b.words) AS nb
+                    FROM cand c JOIN qc_word_sets a ON a.answer_id = c.answer_id
+                    JOIN qc_word_sets b ON b.answer_id = c.other
                 )
-                SELECT i.answer_id, arg_max(i.other, i.i / (na.n + nb.n - i.i)) AS other,
-                       max(i.i / (na.n + nb.n - i.i)) AS score
-                FROM inter i JOIN qc_word_n na ON na.answer_id = i.answer_id JOIN qc_word_n nb ON nb.answer_id = i.other
+                SELECT answer_id, arg_max(other, i / (na + nb - i)) AS other, max(i / (na + nb - i)) AS score
+                FROM inter WHERE i > 0
                 GROUP BY 1) m
             WHERE m.answer_id = e.answer_id;
             UPDATE qc_eval e SET example_score = m.score FROM (

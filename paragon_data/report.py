@@ -489,8 +489,8 @@ def data_summary(workspace: Workspace, con: Any) -> dict[str, Any]:
     }
     if _table_exists(con, "qc_runs"):
         row = con.execute(
-            "SELECT run_id, strftime(started_at, '%Y-%m-%d %H:%M:%S'), n_answers, n_assignments, n_approve, n_reject, n_review, "
-            "n_workers_flagged FROM qc_runs ORDER BY run_id DESC LIMIT 1"
+            "SELECT run_id, strftime(started_at, '%Y-%m-%d %H:%M:%S'), n_answers, n_assignments, n_approve, "
+            "n_reject, n_review, n_workers_flagged FROM qc_runs ORDER BY run_id DESC LIMIT 1"
         ).fetchone()
         if row:
             keys = ("run_id", "started_at", "answers", "assignments", "approve", "reject", "review", "workers_flagged")
@@ -766,6 +766,12 @@ def _cell(metrics: dict[tuple[str, str, str], Metric], eval_id: str, kind: str, 
     return {"success": m.success, "std": m.success_std, "n": m.n_examples, "group": f"{kind}:{name}"}
 
 
+def _bar(label: str, metric: Metric) -> Bar:
+    """A bar in percent; its error bar is drawn within 0..100 (the tables give the spread as measured)."""
+    value = 100 * metric.success
+    return Bar(label, value, min(100 * metric.success_std, 100.0 - value))
+
+
 def _bar_chart(title: str, members: Sequence[EvalRef], index: dict, groups: Sequence[tuple[str, str, str]]) -> str:
     """Grouped bars in percent: one group per (label, kind, name), one bar per evaluation, error bar = std."""
     return bar_chart(
@@ -774,11 +780,7 @@ def _bar_chart(title: str, members: Sequence[EvalRef], index: dict, groups: Sequ
             (
                 label,
                 [
-                    Bar(
-                        ev.label,
-                        100 * index[(ev.eval_id, kind, name)].success,
-                        100 * index[(ev.eval_id, kind, name)].success_std,
-                    )  # fmt: skip
+                    _bar(ev.label, index[(ev.eval_id, kind, name)])
                     for ev in members
                     if (ev.eval_id, kind, name) in index
                 ],
@@ -1010,8 +1012,8 @@ def to_csv(report: dict[str, Any]) -> str:
                 m.group_kind,
                 m.group_name,
                 m.n_examples,
-                f"{m.success:.6f}",
-                f"{m.success_std:.6f}",
+                m.success,
+                m.success_std,
                 ev.repeats,
             ]
         )
@@ -1053,8 +1055,9 @@ def write_report(
         raise ReportError(f"--out {out}: expected an .html file (report.json and report_metrics.csv go beside it)")
     report = gather(workspace, runs, gallery_size, gallery_of)
     json_path, csv_path = out.with_name("report.json"), out.with_name("report_metrics.csv")
-    data = to_json(report)
-    atomic_write_text(json_path, json.dumps(data, indent=1, sort_keys=False, default=str) + "\n")
+    text = json.dumps(to_json(report), indent=1, default=str) + "\n"
+    data = json.loads(text)  # what readers of report.json see (tuples as lists, dates as text)
+    atomic_write_text(json_path, text)
     atomic_write_text(csv_path, to_csv(report))
     atomic_write_text(out, render_html(report))
     mode = 0o666 & ~_umask()

@@ -128,14 +128,14 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the demo (workspace OUT/ws).")] = Path(
         "paragon-demo"
     ),
-    scenes: Annotated[Optional[int], typer.Option(min=10, help="Scenes to generate (default 200).")] = None,
+    scenes: Annotated[Optional[int], typer.Option(min=10, help="Scenes to generate (default 300).")] = None,
     pretrain_steps: Annotated[Optional[int], typer.Option(min=1, help="Pretraining steps (default 400).")] = None,
     finetune_steps: Annotated[
         Optional[int], typer.Option(min=1, help="Fine-tuning steps at most (default 200).")
     ] = None,
     repeats: Annotated[Optional[int], typer.Option(min=1, help="Evaluation repeats (default 3).")] = None,
     workers: Annotated[Optional[int], typer.Option(min=1, help="Generator processes (default 2).")] = None,
-    threads: Annotated[Optional[int], typer.Option(min=0, help="Torch CPU threads (default: torch's).")] = None,
+    threads: Annotated[Optional[int], typer.Option(min=0, help="Torch threads (default 1; 0 = torch default).")] = None,
     size: Annotated[Optional[str], typer.Option(help="Image size WIDTHxHEIGHT (default 320x240).")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Seed of every stage (default 0).")] = None,
     progress: Annotated[bool, typer.Option(help="Show the training progress bars.")] = True,

@@ -146,11 +146,14 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path 
     summary.unparsed_values = con.execute("SELECT coalesce(sum(_unparsed), 0) FROM ingest_rows").fetchone()[0]
 
     # Raw rows: the same row (any file) is stored once.
+    # The raw JSON stays in the staging table (copying it into ingest_rows would move the whole
+    # file once more); ingest_rows keeps its md5 and the staging rowid to join back.
     summary.raw_rows_new = con.execute(
-        """INSERT INTO ingest_raw_rows
-           SELECT _row_hash, ?, _row_number, _line_number, assignment_id, _raw FROM ingest_rows r
-           WHERE NOT EXISTS (SELECT 1 FROM ingest_raw_rows x WHERE x.row_hash = r._row_hash)
-           QUALIFY row_number() OVER (PARTITION BY _row_hash ORDER BY _row_number) = 1""",
+        f"""INSERT INTO ingest_raw_rows
+           SELECT r._row_hash, ?, r._row_number, r._line_number, r.assignment_id, s._raw
+           FROM ingest_rows r JOIN {STAGE} s ON s.rowid = r._stage_rowid
+           WHERE r._row_number IN (SELECT min(_row_number) FROM ingest_rows GROUP BY _row_hash)
+             AND NOT EXISTS (SELECT 1 FROM ingest_raw_rows x WHERE x.row_hash = r._row_hash)""",
         [staged.sha256],
     ).fetchone()[0]
 
@@ -164,8 +167,8 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path 
                                             WHERE h.assignment_id = c.assignment_id) THEN 'seen'
                         WHEN {rank_new} >= {rank_old} THEN 'updated'
                         ELSE 'stale' END AS _outcome
-            FROM (SELECT * FROM ingest_rows WHERE assignment_id IS NOT NULL
-                  QUALIFY row_number() OVER (PARTITION BY assignment_id ORDER BY _row_number DESC) = 1) c
+            FROM (SELECT * FROM ingest_rows
+                  WHERE _row_number IN {_last_rows("assignment_id")}) c
             LEFT JOIN assignments a USING (assignment_id)
             LEFT JOIN (SELECT _row_number, min(batch_id) AS batch_id, count(*) FILTER (WHERE position > 0) AS n_pairs
                        FROM ingest_pairs GROUP BY 1) b USING (_row_number)"""
@@ -178,13 +181,13 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path 
 
     # History: every version not seen before, in file order.
     con.execute(
-        """INSERT INTO assignment_history
+        f"""INSERT INTO assignment_history
            SELECT r.assignment_id,
                   coalesce(m.version, 0) + row_number() OVER (PARTITION BY r.assignment_id ORDER BY r._row_number),
                   r._version, r._row_hash, r.status, r.approval_time, r.rejection_time, r.requester_feedback, ?,
                   r._row_number, coalesce(c._outcome IN ('new', 'updated') AND c._row_number = r._row_number, false), ?
-           FROM (SELECT * FROM ingest_rows WHERE assignment_id IS NOT NULL
-                 QUALIFY row_number() OVER (PARTITION BY assignment_id, _version ORDER BY _row_number DESC) = 1) r
+           FROM (SELECT * FROM ingest_rows
+                 WHERE _row_number IN {_last_rows("assignment_id, _version")}) r
            LEFT JOIN ingest_current c USING (assignment_id)
            LEFT JOIN (SELECT assignment_id, max(version) AS version FROM assignment_history GROUP BY 1) m
              USING (assignment_id)
@@ -275,6 +278,15 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path 
     return summary
 
 
+def _last_rows(key: str) -> str:
+    """SQL set of the row numbers that are the last row of each ``key`` group (rows with an AssignmentId).
+
+    A grouped ``max`` over two narrow columns and a semi-join: cheaper than a window over the wide
+    rows (which carry the raw JSON), with the same result as ``row_number() ... DESC = 1``.
+    """
+    return f"(SELECT max(_row_number) FROM ingest_rows WHERE assignment_id IS NOT NULL GROUP BY {key})"
+
+
 def _pair_positions(con: duckdb.DuckDBPyConnection, staged: StagedFile) -> list[int]:
     """Every pair index k named by the header (``Answer.*_k``, ``Input.task_id_k``) or, for files
     without such columns (API answers), by the keys of ``Answer.taskAnswers``."""
@@ -356,7 +368,11 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
         for dst, src in zip(TIME_COLUMNS, ("_t_" + v for v in TIME_COLUMNS.values()))
     ]
     checks.append("(_t_Reward IS NOT NULL AND reward_usd IS NULL)")
-    checks += [f"(_t_{r} IS NOT NULL AND mturk_rate_total(_t_{r}) IS NULL)" for r in RATE_COLUMNS]
+    checks += [
+        f"(_t_{r} IS NOT NULL AND TRY_CAST(nullif(_rp_{r}['total'], '') AS INTEGER) IS NULL)" for r in RATE_COLUMNS
+    ]
+    # Each rate is matched once (a struct of its regex groups) and read several times.
+    rate_parts = ", ".join(f"mturk_rate_parts({c(r)}) AS _rp_{r}" for r in RATE_COLUMNS)
     unparsed = " + ".join(f"CAST({check} AS INTEGER)" for check in checks)
     text_cols = ", ".join(f"{c(src)} AS _t_{src}" for src in (*TIME_COLUMNS.values(), "Reward", *RATE_COLUMNS))
     sim = (
@@ -378,20 +394,21 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
                            ORDER BY rowid ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING), 0)) AS _ln
                 FROM {STAGE}
             ), s AS (
-                SELECT st.*, n._rn, n._ln FROM {STAGE} st JOIN n ON n._rid = st.rowid
+                SELECT st.*, n._rid, n._rn, n._ln FROM {STAGE} st JOIN n ON n._rid = st.rowid
             ), t AS (
                 SELECT CAST(_rn AS INTEGER) AS _row_number, CAST(_ln AS INTEGER) AS _line_number,
-                       _raw, md5(_raw) AS _row_hash,
+                       _rid AS _stage_rowid, md5(_raw) AS _row_hash,
                        {c("AssignmentId")} AS assignment_id, {c("HITId")} AS hit_id, {c("HITTypeId")} AS hit_type_id,
                        {c("WorkerId")} AS worker_id, {c("AssignmentStatus")} AS status, {c("Title")} AS title,
                        mturk_reward({c("Reward")}) AS reward_usd, {c("RequesterAnnotation")} AS requester_annotation,
                        {times}, {c("RequesterFeedback")} AS requester_feedback,
                        TRY_CAST({c("WorkTimeInSeconds")} AS DOUBLE) AS work_time_seconds,
-                       mturk_rate({c("LifetimeApprovalRate")}) AS lifetime_approval_rate,
-                       mturk_rate_approved({c("LifetimeApprovalRate")}) AS lifetime_approved,
-                       mturk_rate_total({c("LifetimeApprovalRate")}) AS lifetime_total,
-                       mturk_rate({c("Last30DaysApprovalRate")}) AS last30_approval_rate,
-                       mturk_rate({c("Last7DaysApprovalRate")}) AS last7_approval_rate,
+                       {rate_parts},
+                       mturk_rate_of(_rp_LifetimeApprovalRate) AS lifetime_approval_rate,
+                       TRY_CAST(nullif(_rp_LifetimeApprovalRate['approved'], '') AS INTEGER) AS lifetime_approved,
+                       TRY_CAST(nullif(_rp_LifetimeApprovalRate['total'], '') AS INTEGER) AS lifetime_total,
+                       mturk_rate_of(_rp_Last30DaysApprovalRate) AS last30_approval_rate,
+                       mturk_rate_of(_rp_Last7DaysApprovalRate) AS last7_approval_rate,
                        CASE WHEN {sim} THEN 'simulated'
                             ELSE coalesce(mturk_channel({c("RequesterAnnotation")}), 'mturk') END AS channel,
                        CASE WHEN {sim} THEN 'simulated' ELSE 'human' END AS source,
@@ -400,7 +417,7 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
                        {text_cols},
                        {task_answers} AS _ta,
                        {values} AS _av,
-                       * EXCLUDE (_raw, _line, _nl, _rn, _ln)
+                       * EXCLUDE (_raw, _line, _nl, _rid, _rn, _ln)
                 FROM s
             ), u AS (
                 SELECT *, {pairs_expr} AS _pairs,
@@ -409,8 +426,8 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
                        (_ta IS NOT NULL AND _av IS NULL) AS _task_answers_invalid
                 FROM t
             )
-            SELECT _row_number, _line_number, _raw, _row_hash, assignment_id, hit_id, hit_type_id, worker_id, status,
-                   title, reward_usd, requester_annotation, {", ".join(TIME_COLUMNS)}, requester_feedback,
+            SELECT _row_number, _line_number, _stage_rowid, _row_hash, assignment_id, hit_id, hit_type_id, worker_id,
+                   status, title, reward_usd, requester_annotation, {", ".join(TIME_COLUMNS)}, requester_feedback,
                    work_time_seconds, lifetime_approval_rate, lifetime_approved, lifetime_total, last30_approval_rate,
                    last7_approval_rate, channel, source, _annotation_batch, _input_batch, _input_hit, _answer_batch,
                    _answer_hit, _pairs, _task_answers_invalid, {unparsed} AS _unparsed, {version} AS _version

@@ -207,6 +207,10 @@ CREATE OR REPLACE TEMP MACRO mturk_rate_total(s) AS (
     TRY_CAST(nullif(regexp_extract(trim(coalesce(s, '')), {_sql_str(RATE_RE)}, 4), '') AS INTEGER));
 CREATE OR REPLACE TEMP MACRO mturk_rate(s) AS (
     CAST(mturk_rate_approved(s) AS DOUBLE) / nullif(mturk_rate_total(s), 0));
+CREATE OR REPLACE TEMP MACRO mturk_rate_parts(s) AS (
+    regexp_extract(trim(coalesce(s, '')), {_sql_str(RATE_RE)}, ['share', 'fraction', 'approved', 'total']));
+CREATE OR REPLACE TEMP MACRO mturk_rate_of(parts) AS (
+    TRY_CAST(nullif(parts.approved, '') AS INTEGER) / nullif(TRY_CAST(nullif(parts.total, '') AS INTEGER), 0));
 CREATE OR REPLACE TEMP MACRO mturk_channel(a) AS (
     nullif(regexp_extract(trim(coalesce(a, '')), {_sql_str(ANNOTATION_RE)}, 1), ''));
 CREATE OR REPLACE TEMP MACRO mturk_batch(a) AS (
@@ -241,8 +245,9 @@ def sql_time(column: str, samples: list[str]) -> str:
     if fast is None:
         return f"mturk_time({column})"
     fmt, hours = fast
+    # coalesce evaluates the general macro only for the rows the fast format did not parse, and
+    # strptime runs once per value (a CASE WHEN fast IS NOT NULL THEN fast would run it twice).
     return (
-        f"CASE WHEN try_strptime({column}, {_sql_str(fmt)}) IS NOT NULL "
-        f"THEN try_strptime({column}, {_sql_str(fmt)}) - to_microseconds({round(hours * 3600e6)}) "
-        f"ELSE mturk_time({column}) END"
+        f"coalesce(try_strptime({column}, {_sql_str(fmt)}) - to_microseconds({round(hours * 3600e6)}), "
+        f"mturk_time({column}))"
     )

@@ -260,7 +260,9 @@ def _stage_csv(con: duckdb.DuckDBPyConnection, path: Path, data: bytes) -> tuple
         newlines = "0"
     else:
         newlines = " + ".join(
-            f"coalesce(length({_ident(n)}) - length(replace({_ident(n)}, chr(10), '')), 0)" for n in names
+            # strlen counts bytes: no UTF-8 decoding, and a newline is one byte.
+            f"coalesce(strlen({_ident(n)}) - strlen(replace({_ident(n)}, chr(10), '')), 0)"
+            for n in names
         )
     select = (
         f"SELECT CAST({raw} AS VARCHAR) AS _raw, CAST(NULL AS INTEGER) AS _line, CAST({newlines} AS INTEGER) AS _nl, *"
