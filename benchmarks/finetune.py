@@ -63,7 +63,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
+    from paragon_data.cli.model import _quiet_transformers
     from paragon_data.demo import DEMO_MODEL, DemoConfig, run_demo
+
+    _quiet_transformers()
 
     config = DemoConfig(
         scenes=args.scenes,

@@ -523,7 +523,9 @@ def _now() -> datetime:
 
 
 def _batch_id(ws: Workspace, task_ids: Sequence[str], config: HitsConfig) -> str:
-    text = json.dumps({"workspace": str(ws.root), "tasks": list(task_ids), "settings": as_dict(config)}, sort_keys=True)
+    """Named by its tasks and settings only, so a batch (and a crowd simulated on it) is the same
+    wherever the workspace lives; a task is never in two batches, so ids stay unique."""
+    text = json.dumps({"tasks": list(task_ids), "settings": as_dict(config)}, sort_keys=True)
     return "b" + hashlib.sha256(text.encode()).hexdigest()[:8]
 
 

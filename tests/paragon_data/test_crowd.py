@@ -25,7 +25,9 @@ from paragon_data.workspace import Workspace, open_workspace
 runner = CliRunner()
 NOW = datetime(2026, 8, 1, 12, 0, 0)
 HITS = HitsConfig(pairs_per_hit=3, assignments=5, reward_usd=1.2, gold_fraction=0.1)
-CROWD = CrowdConfig(workers=30, seed=2, bad_fraction=0.2)
+# Batch ids no longer depend on the workspace's path, so this small crowd is the same in every run;
+# with seed 1 at least three of the five bad kinds get work (which ones is chance in a batch this small).
+CROWD = CrowdConfig(workers=30, seed=1, bad_fraction=0.2)
 FIELDS = ("task_id", "instruction", "seconds", "pasted")
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
 from html.parser import HTMLParser
 from pathlib import Path
@@ -165,10 +166,14 @@ def test_worker_text_is_escaped_and_nothing_is_fetched(report, hostile: str) -> 
     assert any(card["text"] == HOSTILE for card in cards)
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(  # CI installs chromium (.ci/run), so there a missing browser fails instead of skipping
+    not Path(CHROMIUM).exists() and not os.environ.get("CI"), reason="needs Debian's chromium at /usr/bin/chromium"
+)
 def test_report_renders_in_headless_chromium(report, tmp_path: Path) -> None:
-    playwright = pytest.importorskip("playwright.sync_api")
-    if not Path(CHROMIUM).exists():
-        pytest.skip("Debian's chromium is not installed")
+    from playwright import sync_api as playwright
+
+    os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
     screenshot = tmp_path / "report.png"
     with playwright.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
