@@ -72,9 +72,10 @@ EXTERNAL_SUBMIT_URL = "https://www.mturk.com/mturk/externalSubmit"
 SANDBOX_EXTERNAL_SUBMIT_URL = "https://workersandbox.mturk.com/mturk/externalSubmit"
 PREVIEW_ASSIGNMENT_ID = "ASSIGNMENT_ID_NOT_AVAILABLE"  # what MTurk passes while a worker only previews
 
-_DAYS = ("Mon", "Tue", "Wed", "Thu", "Fri", "Sat", "Sun")
-_MONTHS = ("Jan", "Feb", "Mar", "Apr", "May", "Jun", "Jul", "Aug", "Sep", "Oct", "Nov", "Dec")
-# Zone abbreviations seen in real exports (Java prints the requester's zone), hours from UTC.
+JAVA_DAYS = ("Mon", "Tue", "Wed", "Thu", "Fri", "Sat", "Sun")
+JAVA_MONTHS = ("Jan", "Feb", "Mar", "Apr", "May", "Jun", "Jul", "Aug", "Sep", "Oct", "Nov", "Dec")
+# Zone abbreviations Java prints (it uses the requester's zone; US zones first), hours east of UTC.
+# The one table of them: ingest's SQL time parsing is built from it too.
 ZONE_OFFSETS: dict[str, int] = {
     "UTC": 0,
     "GMT": 0,
@@ -87,6 +88,19 @@ ZONE_OFFSETS: dict[str, int] = {
     "CDT": -5,
     "EST": -5,
     "EDT": -4,
+    "AKST": -9,
+    "AKDT": -8,
+    "HST": -10,
+    "WET": 0,
+    "BST": 1,
+    "CET": 1,
+    "CEST": 2,
+    "EET": 2,
+    "EEST": 3,
+    "JST": 9,
+    "KST": 9,
+    "AEST": 10,
+    "AEDT": 11,
 }
 
 
@@ -119,7 +133,7 @@ def _utc(dt: datetime) -> datetime:
 def java_date(dt: datetime) -> str:
     """Java's ``Date.toString()`` in UTC: "Wed Sep 14 20:25:02 UTC 2016" (English names, any locale)."""
     t = _utc(dt)
-    return f"{_DAYS[t.weekday()]} {_MONTHS[t.month - 1]} {t.day:02d} {t:%H:%M:%S} UTC {t.year:04d}"
+    return f"{JAVA_DAYS[t.weekday()]} {JAVA_MONTHS[t.month - 1]} {t.day:02d} {t:%H:%M:%S} UTC {t.year:04d}"
 
 
 def parse_mturk_time(text: str) -> datetime | None:
@@ -136,9 +150,9 @@ def parse_mturk_time(text: str) -> datetime | None:
         return None
     parts = text.split()
     try:
-        if len(parts) == 6 and parts[0] in _DAYS and parts[1] in _MONTHS:
+        if len(parts) == 6 and parts[0] in JAVA_DAYS and parts[1] in JAVA_MONTHS:
             _, month, day, clock, zone, year = parts
-            naive = datetime.strptime(f"{year}-{_MONTHS.index(month) + 1:02d}-{day} {clock}", "%Y-%m-%d %H:%M:%S")
+            naive = datetime.strptime(f"{year}-{JAVA_MONTHS.index(month) + 1:02d}-{day} {clock}", "%Y-%m-%d %H:%M:%S")
         elif len(parts) == 3:
             date, clock, zone = parts
             naive = datetime.strptime(f"{date} {clock}", "%Y-%m-%d %H:%M:%S")

@@ -23,8 +23,11 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timedelta
 from decimal import Decimal, InvalidOperation
+
+from paragon_data.mturk_format import JAVA_MONTHS, ZONE_OFFSETS  # one table of Java's zones and names
+from paragon_data.mturk_format import java_date as format_java_time  # the writer's own format
 
 __all__ = [
     "ZONE_OFFSETS",
@@ -36,37 +39,6 @@ __all__ = [
     "format_java_time",
     "sql_macros",
 ]
-
-#: Hours east of UTC for the zone abbreviations Java prints (US zones first: MTurk requesters).
-ZONE_OFFSETS: dict[str, float] = {
-    "UTC": 0,
-    "GMT": 0,
-    "Z": 0,
-    "PST": -8,
-    "PDT": -7,
-    "MST": -7,
-    "MDT": -6,
-    "CST": -6,
-    "CDT": -5,
-    "EST": -5,
-    "EDT": -4,
-    "AKST": -9,
-    "AKDT": -8,
-    "HST": -10,
-    "WET": 0,
-    "BST": 1,
-    "CET": 1,
-    "CEST": 2,
-    "EET": 2,
-    "EEST": 3,
-    "JST": 9,
-    "KST": 9,
-    "AEST": 10,
-    "AEDT": 11,
-}
-
-_MONTHS = ("Jan", "Feb", "Mar", "Apr", "May", "Jun", "Jul", "Aug", "Sep", "Oct", "Nov", "Dec")
-_DAYS = ("Mon", "Tue", "Wed", "Thu", "Fri", "Sat", "Sun")
 
 JAVA_TIME_RE = r"^[A-Za-z]{3} ([A-Za-z]{3}) +(\d{1,2}) (\d{1,2}):(\d{2}):(\d{2}) ([A-Za-z]{1,5}) (\d{4})$"
 ISO_TIME_RE = r"^(\d{4})-(\d{2})-(\d{2})[T ](\d{2}):(\d{2}):(\d{2})(\.\d+)? ?(UTC|GMT|Z|[+-]\d{2}:?\d{2})?$"
@@ -85,9 +57,9 @@ def parse_time(text: str | None) -> datetime | None:
     match = re.match(JAVA_TIME_RE, text)
     if match:
         month, day, hour, minute, second, zone, year = match.groups()
-        if month.title() not in _MONTHS or zone.upper() not in ZONE_OFFSETS:
+        if month.title() not in JAVA_MONTHS or zone.upper() not in ZONE_OFFSETS:
             return None
-        local = datetime(int(year), _MONTHS.index(month.title()) + 1, int(day), int(hour), int(minute), int(second))
+        local = datetime(int(year), JAVA_MONTHS.index(month.title()) + 1, int(day), int(hour), int(minute), int(second))
         return local - timedelta(hours=ZONE_OFFSETS[zone.upper()])
     match = re.match(ISO_TIME_RE, text)
     if match:
@@ -101,13 +73,6 @@ def parse_time(text: str | None) -> datetime | None:
             value = value - offset if zone[0] == "+" else value + offset
         return value
     return None
-
-
-def format_java_time(value: datetime) -> str:
-    """``value`` (naive UTC) as MTurk writes it, in UTC: "Wed Sep 14 20:25:02 UTC 2016"."""
-    if value.tzinfo is not None:
-        value = value.astimezone(timezone.utc).replace(tzinfo=None)
-    return f"{_DAYS[value.weekday()]} {_MONTHS[value.month - 1]} {value.day:02d} {value:%H:%M:%S} UTC {value.year}"
 
 
 def parse_reward(text: str | None) -> Decimal | None:
@@ -158,7 +123,7 @@ def sql_macros() -> str:
     """
     zones = ", ".join(f"{_sql_str(k)}: {float(v)}" for k, v in ZONE_OFFSETS.items())
     zone_whens = " ".join(f"WHEN {_sql_str(k)} THEN {float(v)}" for k, v in ZONE_OFFSETS.items())
-    months = ", ".join(f"{_sql_str(m.upper())}: {i + 1}" for i, m in enumerate(_MONTHS))
+    months = ", ".join(f"{_sql_str(m.upper())}: {i + 1}" for i, m in enumerate(JAVA_MONTHS))
     java, iso = _sql_str(JAVA_TIME_RE), _sql_str(ISO_TIME_RE)
     return f"""
 CREATE OR REPLACE TEMP MACRO mturk_java_time(s) AS (
