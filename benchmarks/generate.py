@@ -12,36 +12,13 @@ import json
 import os
 import platform
 import tempfile
-import threading
-import time
 from dataclasses import replace
 from pathlib import Path
 
-import psutil
+from memory import PeakMemory  # benchmarks/memory.py, beside this script
 
 from paragon_data.generate import run_generation
 from paragon_data.workspace import init_workspace
-
-
-class PeakMemory(threading.Thread):
-    """Samples the resident memory of this process tree until stopped."""
-
-    def __init__(self) -> None:
-        super().__init__(daemon=True)
-        self.peak = 0
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        me = psutil.Process()
-        while not self.stop.is_set():
-            total = 0
-            for process in [me, *me.children(recursive=True)]:
-                try:
-                    total += process.memory_info().rss
-                except psutil.NoSuchProcess:
-                    pass
-            self.peak = max(self.peak, total)
-            time.sleep(0.05)
 
 
 def main() -> None:

@@ -18,37 +18,18 @@ import json
 import os
 import platform
 import tempfile
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
 
-import psutil
 import torch
+from memory import PeakMemory  # benchmarks/memory.py, beside this script
 
 from paragon.cache import Encoders, attach_features
 from paragon.data import DataSelection, load_selection
 from paragon.evaluation import evaluate
 from paragon.training import load_recipe, shard_name, train
 from paragon_data.workspace import Workspace, init_workspace, open_workspace
-
-
-class PeakMemory(threading.Thread):
-    """Samples the resident memory of this process until stopped."""
-
-    def __init__(self) -> None:
-        super().__init__(daemon=True)
-        self.peak = 0
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        me = psutil.Process()
-        while not self.stop.is_set():
-            self.peak = max(self.peak, me.memory_info().rss)
-            time.sleep(0.05)
-
-    def reset(self) -> None:
-        self.peak = psutil.Process().memory_info().rss
 
 
 def generated(root: Path, scenes: int) -> Workspace:
