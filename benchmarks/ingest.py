@@ -8,8 +8,12 @@ quotes, newlines, emoji and CJK), a workspace whose tasks and batch it refers to
 
 * ``ingest_s``: ``paragon-data ingest`` of the file (parse, raw rows, typed assignments, answers);
 * ``qc_s``: ``paragon-data qc`` (every rule, worker statistics, decisions);
-* ``baseline_s``: ``pandas.read_csv`` + ``DataFrame.to_sql`` of the same file into SQLite, the
-  common hand-rolled route (it only stores the columns: no answers, no QC);
+* ``baseline_same_job_s``: the same job (every row kept, typed assignments, answers mapped to
+  tasks, every QC rule, worker statistics, decisions) written with pandas + SQLite the common
+  hand-rolled way (``benchmarks/ingest_baseline.py``); its decisions are compared with ours
+  (``baseline_agreement``: share of assignments with the same decision);
+* ``baseline_load_only_s``: ``pandas.read_csv`` + ``DataFrame.to_sql`` of the file alone, a floor
+  for any pandas + SQLite route (no answers, no QC);
 
 and prints one JSON object. Target: ingest + QC of 100K rows in at most 3 s and at least 3x faster
 than the baseline.
@@ -32,6 +36,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from ingest_baseline import agreement, same_job_baseline  # noqa: E402
 
 from paragon_data.config import QCConfig  # noqa: E402
 from paragon_data.ingest.load import ingest_file  # noqa: E402
@@ -162,7 +169,7 @@ def make_results(path: Path, rows: int, pairs: int, n_workers: int, tasks: list,
     path.write_text(out.getvalue(), encoding="utf-8", newline="")
 
 
-def baseline(path: Path, folder: Path) -> float:
+def load_only_baseline(path: Path, folder: Path) -> float:
     import pandas as pd
 
     started = time.perf_counter()
@@ -200,7 +207,11 @@ def main() -> None:
         t0 = time.perf_counter()
         qc = run_qc(ws, QCConfig())
         qc_s = time.perf_counter() - t0
-        base_s = baseline(path, folder)
+        with ws.connect(read_only=True) as con:
+            ours = dict(con.execute("SELECT assignment_id, decision FROM qc_decisions").fetchall())
+        same = same_job_baseline(path, ws.db_path, folder / "baseline_same_job.sqlite", QCConfig())
+        base_s = load_only_baseline(path, folder)
+        total = ingest_s + qc_s
         result = {
             "rows": args.rows,
             "pairs_per_row": args.pairs,
@@ -209,9 +220,13 @@ def main() -> None:
             "generate_s": round(generate_s, 2),
             "ingest_s": round(ingest_s, 3),
             "qc_s": round(qc_s, 3),
-            "ingest_qc_s": round(ingest_s + qc_s, 3),
-            "baseline_pandas_sqlite_s": round(base_s, 3),
-            "speedup_vs_baseline": round(base_s / (ingest_s + qc_s), 2),
+            "ingest_qc_s": round(total, 3),
+            "baseline_same_job_s": round(same["seconds"], 3),
+            "baseline_same_job_stages_s": {k: round(same[k], 3) for k in ("read_s", "answers_s", "qc_s", "sqlite_s")},
+            "baseline_agreement": round(agreement(ours, same["assignment_decisions"]), 4),
+            "speedup_vs_same_job_baseline": round(same["seconds"] / total, 2),
+            "baseline_load_only_s": round(base_s, 3),
+            "speedup_vs_load_only_baseline": round(base_s / total, 2),
             "decisions": {"approve": qc.n_approve, "reject": qc.n_reject, "review": qc.n_review},
             "workers_flagged": qc.n_workers_flagged,
             "cpu_count": os.cpu_count(),

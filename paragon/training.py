@@ -57,7 +57,9 @@ from paragon_data.workspace import Workspace, WorkspaceError
 
 CHECKPOINT_FORMAT = "paragon-checkpoint/1"
 # Settings that change neither the batches nor the updates of a step: not part of a run's identity.
-NON_IDENTITY = ("max_steps", "device", "num_threads", "log_every", "checkpoint_every", "keep_checkpoints")
+NON_IDENTITY = (
+    "max_steps", "max_minutes", "device", "num_threads", "log_every", "checkpoint_every", "keep_checkpoints",
+)  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------
@@ -96,6 +98,9 @@ class TrainConfig:
 
     Attributes:
         max_steps: optimiser steps of the run (a resumed run stops there too).
+        max_minutes: a wall-clock budget for this invocation (0 = none): the run stops after the
+            step that exceeds it, writes a checkpoint and is marked ``time_limit``; ``resume``
+            continues it. The schedule still follows ``max_steps``.
         batch_size: examples per step (padded and masked, not one at a time).
         lr, betas, weight_decay: Adam's.
         schedule: ``constant`` or ``cosine`` (decay to ``lr * min_lr_ratio`` at ``max_steps``),
@@ -111,6 +116,7 @@ class TrainConfig:
     """
 
     max_steps: int = 2000
+    max_minutes: float = 0.0
     batch_size: int = 32
     lr: float = 1e-3
     betas: tuple[float, float] = (0.9, 0.999)
@@ -135,6 +141,8 @@ class TrainConfig:
         for name in ("warmup_steps", "eval_every", "patience", "keep_checkpoints", "num_threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name}={getattr(self, name)}: expected >= 0")
+        if self.max_minutes < 0:
+            raise ValueError(f"train.max_minutes={self.max_minutes}: expected >= 0 (0 = no time limit)")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError("train.lr > 0, train.weight_decay >= 0 and train.grad_clip >= 0")
         if self.schedule not in ("constant", "cosine"):
@@ -378,6 +386,7 @@ class TrainResult:
     final_loss: float
     best_val: float | None
     stopped_early: bool
+    out_of_time: bool
     samples_per_s: float
     seconds: float
     n_examples: int
@@ -664,7 +673,7 @@ def _train(
     window_start = run_start = time.perf_counter()
     last_loss = math.nan
     last_path = existing[-1] if existing else None
-    stopped_early = False
+    stopped_early = out_of_time = False
     step = start_step
     total_samples = 0
     try:
@@ -716,9 +725,12 @@ def _train(
                 else:
                     bad_evals += 1
                 stopped_early = bool(cfg.patience) and bad_evals >= cfg.patience
+            out_of_time = bool(cfg.max_minutes) and time.perf_counter() - run_start >= 60 * cfg.max_minutes
+            if dist.active:  # every rank stops at the same step
+                out_of_time = bool(dist.mean(torch.tensor(float(out_of_time), device=device)) > 0)
             if dist.main and (step % cfg.checkpoint_every == 0 or step == cfg.max_steps or best or stopped_early):
                 last_path = save(step, last_loss, val_loss, best)
-            if stopped_early:
+            if stopped_early or out_of_time:
                 break
     finally:
         bar.close()
@@ -727,7 +739,7 @@ def _train(
         if last_path is None or not last_path.name.endswith(f"{step:08d}.pt"):
             last_path = save(step, last_loss, None, False)
         with workspace.connect() as con:
-            status = "stopped_early" if stopped_early else "finished"
+            status = "stopped_early" if stopped_early else "time_limit" if out_of_time else "finished"
             con.execute(
                 "UPDATE training_runs SET status = ?, last_step = ?, updated_at = ? WHERE run_id = ?",
                 [status, step, _now(), run_id],
@@ -742,6 +754,7 @@ def _train(
         final_loss=last_loss,
         best_val=None if math.isinf(best_val) else best_val,
         stopped_early=stopped_early,
+        out_of_time=out_of_time,
         samples_per_s=total_samples / max(seconds, 1e-9),
         seconds=seconds,
         n_examples=len(examples),

@@ -278,8 +278,20 @@ class QCConfig:
     min_common_word_share: float = 0.25  # not_english: share of words from the English word list
     unseen_words: list[str] = field(  # mentions_unseen: words (one each) for what the robot cannot see
         default_factory=lambda: [
-            "before", "after", "image", "images", "picture", "pictures", "photo", "photos", "pic", "pics",
-            "screenshot", "screen", "frame", "originally",
+            "before",
+            "after",
+            "image",
+            "images",
+            "picture",
+            "pictures",
+            "photo",
+            "photos",
+            "pic",
+            "pics",
+            "screenshot",
+            "screen",
+            "frame",
+            "originally",
         ]  # fmt: skip
     )
     duplicate_min_words: int = 3  # duplicate: shorter answers are left to too_short

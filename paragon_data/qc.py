@@ -62,7 +62,7 @@ import duckdb
 from paragon_data.catalog import KINDS, PALETTE
 from paragon_data.config import QCConfig, as_dict
 from paragon_data.instructions import plural
-from paragon_data.workspace import Workspace
+from paragon_data.workspace import Workspace, WorkspaceError
 
 __all__ = ["QCResult", "run_qc", "ENGLISH_WORDS", "RELATION_WORDS", "target_terms", "batch_examples", "normalise"]
 
@@ -159,10 +159,10 @@ def batch_examples(con: duckdb.DuckDBPyConnection, workspace: Workspace) -> list
         except (TypeError, ValueError):
             example = None
         if example is None and folder:
-            path = Path(folder) if Path(folder).is_absolute() else workspace.root / folder
-            try:
-                example = json.loads((path / "batch.json").read_text(encoding="utf-8")).get("example")
-            except (OSError, ValueError):
+            try:  # a folder path from the database never leads outside the workspace
+                manifest = workspace.resolve(Path(folder) / "batch.json")
+                example = json.loads(manifest.read_text(encoding="utf-8")).get("example")
+            except (OSError, ValueError, WorkspaceError):
                 example = None
         if example is None:
             if fallback is None:
@@ -277,8 +277,9 @@ def run_qc(
             raise
         finally:
             for table in (
-                "qc_terms", "qc_examples", "qc_eval", "qc_rel_words", "qc_tokens", "qc_common", "qc_unseen",
-                "qc_example_words", "qc_words", "qc_word_n", "qc_word_sets",
+                "qc_terms", "qc_eval", "qc_rel_words", "qc_tokens", "qc_common", "qc_unseen", "qc_example_words",
+                "qc_order", "qc_base", "qc_tok", "qc_seen", "qc_words", "qc_named", "qc_rel", "qc_dup", "qc_near",
+                "qc_example",
             ):  # fmt: skip
                 con.execute(f"DROP TABLE IF EXISTS temp.{table}")
     return QCResult(
@@ -303,7 +304,6 @@ def _prepare(con: duckdb.DuckDBPyConnection, config: QCConfig, examples: list, t
         [(kind, colour, term) for kind, colour in targets for term in target_terms(kind, colour)],
         "kind VARCHAR, colour VARCHAR, term VARCHAR",
     )
-    _words_table(con, "qc_examples", [(b, normalise(t)) for b, t in examples], "batch_id VARCHAR, norm VARCHAR")
     _words_table(
         con,
         "qc_example_words",
@@ -321,83 +321,159 @@ def _prepare(con: duckdb.DuckDBPyConnection, config: QCConfig, examples: list, t
 
 
 def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
-    """``qc_eval``: one row per answer with what every rule needs and whether it fails."""
+    """``qc_eval``: one row per answer with what every rule needs and whether it fails.
+
+    Built from narrow temporary tables keyed by ``aid``, the answer's place in "earlier" order
+    (SubmitTime, then answer id): windows and joins run on integers, and only the last statement
+    touches the wide rows. Equal texts, tasks and signatures are compared by their 64-bit hashes.
+    """
+    # "Earlier" order on a narrow projection: sorting the wide rows would move every text.
     con.execute(
-        """CREATE TEMP TABLE qc_tokens AS
-           SELECT answer_id, unnest(string_split(_norm, ' ')) AS token
-           FROM (SELECT answer_id,
-                        trim(regexp_replace(lower(coalesce(text, '')), '[^\\p{L}\\p{N}]+', ' ', 'g')) AS _norm
-                 FROM answers)
-           WHERE _norm <> ''"""
+        """CREATE TEMP TABLE qc_order AS
+           SELECT an.answer_id, CAST(row_number() OVER (
+                      ORDER BY coalesce(s.submit_time, TIMESTAMP '1970-01-01'), an.answer_id) AS INTEGER) AS aid
+           FROM answers an LEFT JOIN assignments s USING (assignment_id)"""
+    )
+    con.execute(
+        """CREATE TEMP TABLE qc_base AS
+           WITH n AS (
+               SELECT an.*, trim(regexp_replace(lower(coalesce(an.text, '')), '[^\\p{L}\\p{N}]+', ' ', 'g')) AS norm
+               FROM answers an
+           )
+           SELECT q.aid, n.answer_id, n.assignment_id, n.position, n.task_id, n.batch_id, n.worker_id, n.gold,
+                  n.source, coalesce(n.text, '') AS text, n.norm,
+                  CASE WHEN n.norm = '' THEN [] ELSE string_split(n.norm, ' ') END AS tokens,
+                  coalesce(n.seconds, s.work_time_seconds / nullif(s.n_pairs, 0)) AS seconds,
+                  n.seconds IS NULL AS seconds_estimated,
+                  length(regexp_replace(coalesce(n.text, ''), '[^A-Za-z]', '', 'g')) AS n_ascii_letters,
+                  o.kind, o.colour, t.relation_1 AS relation,
+                  hash(coalesce(o.kind, ''), coalesce(o.colour, ''), coalesce(t.signature, n.task_id)) AS sig_h
+           FROM n JOIN qc_order q USING (answer_id)
+           LEFT JOIN assignments s USING (assignment_id)
+           LEFT JOIN tasks t USING (task_id)
+           LEFT JOIN objects o ON o.scene_id = t.scene_id AND o.obj_index = t.target_index"""
+    )
+    con.execute("CREATE TEMP TABLE qc_tokens AS SELECT aid, unnest(tokens) AS token FROM qc_base")
+    # Per-answer word statistics: the word tables are small, the joins are on the token.
+    con.execute(
+        """CREATE TEMP TABLE qc_tok AS
+           SELECT k.aid, count(*) AS n_common FROM qc_tokens k JOIN qc_common c ON c.word = k.token GROUP BY 1"""
+    )
+    con.execute(
+        """CREATE TEMP TABLE qc_seen AS
+           SELECT k.aid, list(DISTINCT k.token) AS unseen FROM qc_tokens k JOIN qc_unseen u ON u.word = k.token
+           GROUP BY 1"""
+    )
+    # The target named exactly, or (terms and words of 4+ letters) with one typo ("mugg", "caan"):
+    # the edit distance runs only for the few answers that name no term exactly.
+    con.execute(
+        """CREATE TEMP TABLE qc_named AS
+           SELECT DISTINCT k.aid FROM qc_tokens k JOIN qc_base b USING (aid)
+           JOIN qc_terms t ON t.kind = b.kind AND t.colour = b.colour AND t.term = k.token"""
+    )
+    con.execute(
+        """INSERT INTO qc_named
+           SELECT DISTINCT k.aid
+           FROM (SELECT aid, kind, colour FROM qc_base WHERE aid NOT IN (SELECT aid FROM qc_named)) b
+           JOIN qc_tokens k USING (aid)
+           JOIN qc_terms t ON t.kind = b.kind AND t.colour = b.colour AND length(t.term) >= 4
+           WHERE length(k.token) >= 4 AND damerau_levenshtein(k.token, t.term) <= 1"""
+    )
+    # Gold units: every group of the relation must be matched by a word of the answer; words of
+    # 4+ letters may carry one typo ("nest to", "rigth"). The edit distance runs once per distinct
+    # (word, relation word), not once per answer.
+    con.execute(
+        """CREATE TEMP TABLE qc_rel AS
+           WITH gold_tokens AS (
+               SELECT k.aid, k.token, b.relation FROM qc_tokens k JOIN qc_base b USING (aid) WHERE b.gold
+           ), rel_match AS (
+               SELECT DISTINCT t.token, w.relation, w.grp
+               FROM (SELECT DISTINCT token FROM gold_tokens) t JOIN qc_rel_words w
+                 ON t.token = w.word OR (length(w.word) >= 4 AND length(t.token) >= 4
+                                         AND damerau_levenshtein(t.token, w.word) <= 1)
+           ), need AS (
+               SELECT DISTINCT b.aid, b.relation, w.grp FROM qc_base b JOIN qc_rel_words w USING (relation)
+               WHERE b.gold
+           ), have AS (
+               SELECT DISTINCT k.aid, m.relation, m.grp FROM gold_tokens k JOIN rel_match m USING (token, relation)
+           )
+           SELECT n.aid, bool_and(h.aid IS NOT NULL) AS relation_ok
+           FROM need n LEFT JOIN have h USING (aid, relation, grp)
+           GROUP BY 1"""
+    )
+    # Duplicates: an earlier answer with the same text for a task it cannot also describe
+    # (another target or relations), or by another worker for the same task.
+    con.execute(
+        """CREATE TEMP TABLE qc_dup AS
+           WITH k AS (
+               SELECT aid, hash(norm) AS norm_h, sig_h, hash(task_id) AS task_h,
+                      CASE WHEN worker_id IS NOT NULL THEN hash(worker_id) END AS worker_h
+               FROM qc_base WHERE norm <> ''
+           ), w AS (
+               SELECT aid, sig_h, worker_h,
+                      min(sig_h) OVER w_text AS min_sig, max(sig_h) OVER w_text AS max_sig,
+                      min(worker_h) OVER w_task AS min_worker, max(worker_h) OVER w_task AS max_worker
+               FROM k
+               WINDOW w_text AS (PARTITION BY norm_h ORDER BY aid ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING),
+                      w_task AS (PARTITION BY norm_h, task_h ORDER BY aid
+                                 ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING)
+           )
+           SELECT aid, coalesce(min_sig <> sig_h OR max_sig <> sig_h, false) AS dup_other_task,
+                  coalesce(min_worker <> worker_h OR max_worker <> worker_h, false) AS dup_other_worker
+           FROM w"""
+    )
+    # Near-duplicates: word-set Jaccard with earlier answers by other workers for the same task.
+    # Sets whose sizes differ by more than the threshold allows cannot reach it (J <= min/max):
+    # such pairs are not compared, which changes no flag.
+    near, copy = config.near_duplicate_jaccard, config.copy_example_jaccard
+    con.execute(
+        """CREATE TEMP TABLE qc_words AS
+           SELECT aid, answer_id, worker_id, batch_id, hash(task_id) AS task_h, hash(norm) AS norm_h,
+                  list_distinct(tokens) AS words, len(list_distinct(tokens)) AS n
+           FROM qc_base WHERE norm <> ''"""
+    )
+    con.execute(
+        f"""CREATE TEMP TABLE qc_near AS
+           WITH c AS (
+               SELECT x.aid, y.answer_id AS other, len(list_intersect(x.words, y.words)) AS i,
+                      len(x.words) AS na, len(y.words) AS nb
+               FROM qc_words x JOIN qc_words y
+                 ON x.task_h = y.task_h AND y.aid < x.aid AND x.worker_id IS DISTINCT FROM y.worker_id
+                AND x.norm_h <> y.norm_h AND least(x.n, y.n) >= {near} * greatest(x.n, y.n)
+           )
+           SELECT aid, arg_max(other, i / (na + nb - i)) AS near_of, max(i / (na + nb - i)) AS near_score
+           FROM c WHERE i > 0 GROUP BY 1"""
+    )
+    # Copies of a batch's examples: the same Jaccard against each example's word set.
+    con.execute(
+        f"""CREATE TEMP TABLE qc_example AS
+           WITH e AS (SELECT batch_id, example, list(DISTINCT token) AS words FROM qc_example_words GROUP BY 1, 2),
+           c AS (
+               SELECT w.aid, len(list_intersect(w.words, e.words)) AS i, w.n AS na, len(e.words) AS ne
+               FROM qc_words w JOIN e USING (batch_id)
+               WHERE least(w.n, len(e.words)) >= {copy} * greatest(w.n, len(e.words))
+           )
+           SELECT aid, max(i / (na + ne - i)) AS example_score FROM c GROUP BY 1"""
     )
     placeholder = _list(["{}", "n/a", "na", "none", "null", "nil", "-", "."])
     con.execute(
         f"""CREATE TEMP TABLE qc_eval AS
-        WITH a AS (
-            SELECT an.answer_id, an.assignment_id, an.position, an.task_id, an.batch_id, an.worker_id, an.gold,
-                   an.source, coalesce(an.text, '') AS text,
-                   trim(regexp_replace(lower(coalesce(an.text, '')), '[^\\p{{L}}\\p{{N}}]+', ' ', 'g')) AS norm,
-                   coalesce(an.seconds, s.work_time_seconds / nullif(s.n_pairs, 0)) AS seconds,
-                   an.seconds IS NULL AS seconds_estimated,
-                   coalesce(s.submit_time, TIMESTAMP '1970-01-01') AS submit_time,
-                   o.kind, o.colour, t.relation_1 AS relation,
-                   coalesce(o.kind, '') || '|' || coalesce(o.colour, '') || '|' || coalesce(t.signature, an.task_id)
-                       AS task_sig
-            FROM answers an
-            LEFT JOIN assignments s USING (assignment_id)
-            LEFT JOIN tasks t USING (task_id)
-            LEFT JOIN objects o ON o.scene_id = t.scene_id AND o.obj_index = t.target_index
-        ), tok AS (
-            SELECT k.answer_id, count(*) AS n_words,
-                   count(*) FILTER (WHERE c.word IS NOT NULL) AS n_common,
-                   list(DISTINCT u.word) FILTER (WHERE u.word IS NOT NULL) AS unseen,
-                   count(*) FILTER (WHERE tt.term IS NOT NULL) AS n_target
-            FROM qc_tokens k
-            JOIN a USING (answer_id)
-            LEFT JOIN qc_common c ON c.word = k.token
-            LEFT JOIN qc_unseen u ON u.word = k.token
-            LEFT JOIN qc_terms tt ON tt.kind = a.kind AND tt.colour = a.colour AND tt.term = k.token
-            GROUP BY 1
-        ), gold_tokens AS (
-            SELECT k.answer_id, k.token FROM qc_tokens k JOIN a USING (answer_id) WHERE a.gold
-        ), rel_match AS (
-            -- which distinct words of gold answers count for which relation group; words of 4+
-            -- letters may carry one typo ("nest to", "rigth"). The edit distance runs once per
-            -- distinct (word, relation word), not once per answer.
-            SELECT DISTINCT t.token, w.relation, w.grp
-            FROM (SELECT DISTINCT token FROM gold_tokens) t JOIN qc_rel_words w
-              ON t.token = w.word OR (length(w.word) >= 4 AND length(t.token) >= 4
-                                      AND damerau_levenshtein(t.token, w.word) <= 1)
-        ), rel AS (
-            -- every group of the relation must be matched by a word of the answer
-            SELECT g.answer_id, bool_and(h.answer_id IS NOT NULL) AS relation_ok
-            FROM (SELECT DISTINCT a.answer_id, a.relation, w.grp FROM a JOIN qc_rel_words w USING (relation)
-                  WHERE a.gold) g
-            LEFT JOIN (SELECT DISTINCT k.answer_id, m.relation, m.grp
-                       FROM gold_tokens k JOIN rel_match m USING (token)) h
-              ON h.answer_id = g.answer_id AND h.relation = g.relation AND h.grp = g.grp
-            GROUP BY 1
-        ), b AS (
-            SELECT a.*, coalesce(tok.n_words, 0) AS n_words, coalesce(tok.n_common, 0) AS n_common,
-                   coalesce(tok.unseen, []) AS unseen, coalesce(tok.n_target, 0) > 0 AS names_target,
-                   coalesce(rel.relation_ok, false) AS relation_ok,
-                   length(regexp_replace(text, '[^\\p{{L}}]', '', 'g')) AS n_letters,
-                   length(regexp_replace(text, '[^A-Za-z]', '', 'g')) AS n_ascii_letters
-            FROM a LEFT JOIN tok USING (answer_id) LEFT JOIN rel USING (answer_id)
-        ), d AS (
-            SELECT b.*,
-                   -- duplicates: is there an earlier answer with the same text for a task it cannot
-                   -- also describe (another target or relations) ...
-                   min(task_sig) OVER w_text AS prev_min_task, max(task_sig) OVER w_text AS prev_max_task,
-                   -- ... or by another worker for the same task?
-                   min(worker_id) OVER w_task AS prev_min_worker, max(worker_id) OVER w_task AS prev_max_worker
-            FROM b
-            WINDOW w_text AS (PARTITION BY norm ORDER BY submit_time, answer_id
-                              ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING),
-                   w_task AS (PARTITION BY norm, task_id ORDER BY submit_time, answer_id
-                              ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING)
+        WITH b AS (
+            SELECT b.* EXCLUDE (sig_h, tokens), len(b.tokens) AS n_words, coalesce(t.n_common, 0) AS n_common,
+                   coalesce(u.unseen, []) AS unseen, n.aid IS NOT NULL AS names_target,
+                   coalesce(r.relation_ok, false) AS relation_ok,
+                   -- letters: an ASCII text needs no Unicode regex (its letters are all a-z)
+                   CASE WHEN strlen(b.text) = length(b.text) THEN b.n_ascii_letters
+                        ELSE length(regexp_replace(b.text, '[^\\p{{L}}]', '', 'g')) END AS n_letters,
+                   coalesce(d.dup_other_task, false) AS dup_other_task,
+                   coalesce(d.dup_other_worker, false) AS dup_other_worker,
+                   x.near_of, x.near_score, e.example_score
+            FROM qc_base b LEFT JOIN qc_tok t USING (aid) LEFT JOIN qc_seen u USING (aid)
+            LEFT JOIN qc_named n USING (aid)
+            LEFT JOIN qc_rel r USING (aid) LEFT JOIN qc_dup d USING (aid) LEFT JOIN qc_near x USING (aid)
+            LEFT JOIN qc_example e USING (aid)
         )
-        SELECT d.*,
+        SELECT b.*,
                norm = '' OR lower(trim(text)) IN (SELECT unnest({placeholder})) AS f_empty,
                norm <> '' AND n_words < {config.min_words} AS f_too_short,
                n_words > {config.max_words} AS f_too_long,
@@ -407,66 +483,12 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                norm <> '' AND NOT names_target AS f_missing_target,
                len(unseen) > 0 AS f_mentions_unseen,
                n_words >= {config.duplicate_min_words} AND (
-                   (prev_min_task IS NOT NULL AND (prev_min_task <> task_sig OR prev_max_task <> task_sig))
-                   OR (n_words >= {config.duplicate_same_task_min_words} AND prev_min_worker IS NOT NULL
-                       AND (prev_min_worker <> worker_id OR prev_max_worker <> worker_id))) AS f_duplicate,
+                   dup_other_task OR (n_words >= {config.duplicate_same_task_min_words} AND dup_other_worker))
+                   AS f_duplicate,
                seconds IS NOT NULL AND seconds < {config.min_seconds_per_pair} AS f_too_fast,
                gold AND norm <> '' AND NOT (names_target AND relation_ok) AS f_failed_gold
-        FROM d"""
+        FROM b"""
     )
-    # Typos ("mugg", "caan"): an answer that names no target term exactly may be one edit away from
-    # one (terms of 4+ letters). Only the few answers that failed the exact match are compared.
-    con.execute(
-        """UPDATE qc_eval e SET names_target = true, f_missing_target = false,
-                  f_failed_gold = e.gold AND e.norm <> '' AND NOT e.relation_ok
-           FROM (SELECT DISTINCT x.answer_id FROM qc_eval x
-                 JOIN qc_tokens k ON k.answer_id = x.answer_id AND length(k.token) >= 4
-                 JOIN qc_terms t ON t.kind = x.kind AND t.colour = x.colour AND length(t.term) >= 4
-                 WHERE NOT x.names_target AND damerau_levenshtein(k.token, t.term) <= 1) m
-           WHERE m.answer_id = e.answer_id"""
-    )
-    # Pairwise rules on small candidate sets: answers of one task by other workers (near_duplicate),
-    # a batch's examples (copy_of_example). Similarity is the Jaccard index of the two sets of
-    # words, counted by joins on the word rows (no per-pair Python or list work).
-    pairwise = """ALTER TABLE qc_eval ADD COLUMN near_of VARCHAR;
-            ALTER TABLE qc_eval ADD COLUMN near_score DOUBLE;
-            ALTER TABLE qc_eval ADD COLUMN example_score DOUBLE;
-            CREATE OR REPLACE TEMP TABLE qc_words AS SELECT DISTINCT answer_id, token FROM qc_tokens;
-            CREATE OR REPLACE TEMP TABLE qc_word_n AS SELECT answer_id, count(*) AS n FROM qc_words GROUP BY 1;
-            CREATE OR REPLACE TEMP TABLE qc_word_sets AS
-                SELECT answer_id, list(token) AS words FROM qc_words GROUP BY 1;
-            UPDATE qc_eval e SET near_of = m.other, near_score = m.score FROM (
-                WITH cand AS (
-                    SELECT x.answer_id, y.answer_id AS other
-                    FROM qc_eval x JOIN qc_eval y
-                      ON x.task_id = y.task_id AND x.worker_id IS DISTINCT FROM y.worker_id
-                     AND (y.submit_time, y.answer_id) < (x.submit_time, x.answer_id)
-                     AND x.norm <> '' AND y.norm <> '' AND x.norm <> y.norm
-                ), inter AS (
-                    -- the two word sets intersected as lists: one row per candidate pair
-                    SELECT c.answer_id, c.other, len(list_intersect(a.words, b.words)) AS i,
-                           len(a.words) AS na, len(b.words) AS nb
-                    FROM cand c JOIN qc_word_sets a ON a.answer_id = c.answer_id
-                    JOIN qc_word_sets b ON b.answer_id = c.other
-                )
-                SELECT answer_id, arg_max(other, i / (na + nb - i)) AS other, max(i / (na + nb - i)) AS score
-                FROM inter WHERE i > 0
-                GROUP BY 1) m
-            WHERE m.answer_id = e.answer_id;
-            UPDATE qc_eval e SET example_score = m.score FROM (
-                WITH inter AS (
-                    SELECT x.answer_id, w.example, count(*) AS i
-                    FROM qc_eval x JOIN qc_words a ON a.answer_id = x.answer_id
-                    JOIN qc_example_words w ON w.batch_id = x.batch_id AND w.token = a.token
-                    GROUP BY 1, 2
-                )
-                SELECT i.answer_id, max(i.i / (na.n + ex.n - i.i)) AS score
-                FROM inter i JOIN qc_word_n na USING (answer_id)
-                JOIN (SELECT example, count(*) AS n FROM qc_example_words GROUP BY 1) ex USING (example)
-                GROUP BY 1) m
-            WHERE m.answer_id = e.answer_id"""
-    for statement in pairwise.split(";\n"):
-        con.execute(statement)
 
 
 _REASONS = {
@@ -479,7 +501,7 @@ _REASONS = {
     "ELSE n_common || ' of ' || n_words || ' words are common English words' END",
     "missing_target": "'does not name the moved object (' || coalesce(colour || ' ', '') || coalesce(kind, '?') || ')'",
     "mentions_unseen": "'mentions what the robot cannot see: ' || array_to_string(unseen, ', ')",
-    "duplicate": "'duplicate of an earlier answer' || CASE WHEN prev_min_task <> task_sig OR prev_max_task <> task_sig "
+    "duplicate": "'duplicate of an earlier answer' || CASE WHEN dup_other_task "
     "THEN ' for a different task' ELSE ' by another worker' END",
     "near_duplicate": "'near-duplicate (' || CAST(round(100 * near_score) AS INTEGER) || '% similar) of answer ' "
     "|| near_of || ' by another worker'",
@@ -696,21 +718,26 @@ def write_decisions(
     """
     import csv
 
+    from paragon_data.ingest.sources import source_rows
+
     plain = plain if plain is not None else out.with_name(out.stem + ".plain.csv")
     with workspace.connect(read_only=True) as con:
         where = "" if include_decided else "WHERE coalesce(a.status, 'Submitted') = 'Submitted'"
         rows = con.execute(
             f"""SELECT a.assignment_id, a.hit_id, a.worker_id, a.batch_id, a.channel, a.source, a.status,
-                       d.decision, d.reasons, d.n_answers, d.n_rejected, d.n_review, r.raw
+                       d.decision, d.reasons, d.n_answers, d.n_rejected, d.n_review, a.file_sha256, a.row_number
                 FROM assignments a JOIN qc_decisions d USING (assignment_id)
-                LEFT JOIN ingest_raw_rows r ON r.row_hash = a.row_hash
                 {where}
                 ORDER BY a.file_sha256, a.row_number"""
         ).fetchall()
+        wanted: dict[str, list[int]] = {}
+        for row in rows:
+            wanted.setdefault(row[12], []).append(row[13])
+        raw_rows = {sha: source_rows(workspace, con, sha, numbers) for sha, numbers in wanted.items()}
     header: dict[str, None] = {}
     records = []
     for row in rows:
-        raw = json.loads(row[12]) if row[12] else {"AssignmentId": row[0], "HITId": row[1], "WorkerId": row[2]}
+        raw = raw_rows[row[12]].get(row[13]) or {"AssignmentId": row[0], "HITId": row[1], "WorkerId": row[2]}
         raw = {k: ("" if v is None else str(v)) for k, v in raw.items() if k not in ("Approve", "Reject")}
         for key in raw:
             header.setdefault(key)

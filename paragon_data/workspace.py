@@ -24,7 +24,7 @@ from paragon_data.config import WorkspaceConfig, as_dict, load_config
 CONFIG_NAME = "paragon.toml"
 DB_NAME = "paragon.duckdb"
 FOLDERS = ("images", "hits", "checkpoints", "reports", "cache", "logs")
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"
 
 
 class WorkspaceError(RuntimeError):

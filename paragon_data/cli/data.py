@@ -39,7 +39,7 @@ def ingest(
                 f"updated, {s.assignments_unchanged} unchanged"
                 + (f", {s.assignments_stale} stale (older status kept in history)" if s.assignments_stale else "")
                 + f"; {s.answers_new} new answers ({s.answers} in all); {s.quarantined} quarantined; "
-                f"{s.raw_rows_new} new raw rows; {s.seconds:.2f} s",
+                f"kept as {escape(s.stored_path)}; {s.seconds:.2f} s",
                 highlight=False,
             )
             for note in s.notes:

@@ -70,6 +70,7 @@ def train(
         f"run {result.run_id}: steps {result.start_step} -> {result.step} on {result.n_examples} examples, "
         f"loss {result.final_loss:.4f}, {result.samples_per_s:.1f} samples/s"
         + (", stopped early" if result.stopped_early else "")
+        + (f", stopped at the {resolved.train.max_minutes:g}-minute limit (--resume continues)" * result.out_of_time)
     )
     console.print(f"checkpoint {ws.relative(result.checkpoint)}")
 

@@ -2,20 +2,21 @@
 
 One transaction per file. Inside it, on the rows ``parse.stage_file`` staged:
 
-1. **raw rows**: every row goes to ``ingest_raw_rows`` with its provenance (file hash, row and
-   line number) unless the very same row (``row_hash``: md5 of its non-empty fields, sorted) is
-   already stored; a file ingested twice, or one overlapping an earlier download, adds nothing.
+1. **the source**: the file itself is stored in the workspace (``sources.store_source``), the
+   lossless copy of every row; the database refers to a row by (file sha256, row number).
 2. **assignments**: keyed by AssignmentId. The last row of an assignment in the file is its
    version there. A version not seen before is *new* (inserted) or *updated* (it replaces the
    stored one: Submitted -> Approved); a Submitted version seen after an Approved/Rejected one is
    *stale*: kept in ``assignment_history`` with ``applied = false``, not applied. Every distinct
-   version goes to ``assignment_history``.
+   version goes to ``assignment_history``; a file ingested twice, or one overlapping an earlier
+   download, adds nothing.
 3. **answers**: pair k of an assignment (fields ``task_id_k``, ``instruction_k``, ``seconds_k``,
    ``pasted_k`` from ``Answer.taskAnswers`` JSON, flattened ``Answer.*`` columns, or, for the task
    id, ``Input.task_id_k``, in that order of precedence) is mapped to its task (``tasks``) and batch
    (answer or Input ``batch_id``, the ``paragon:<channel>:<batch_id>`` RequesterAnnotation, or the
    HIT's units in ``hit_units``). What cannot be mapped goes to ``ingest_quarantine`` with the
-   reason; quarantined answers are mapped again whenever their file is ingested again.
+   reason and the file line; quarantined answers are mapped again whenever their file is ingested
+   again.
 
 Any error rolls the whole file back. Source and channel: ``simulated`` for rows annotated
 ``paragon:simulated:`` or from ``SIM`` workers; otherwise ``human``, channel ``serve`` for
@@ -35,7 +36,8 @@ from typing import Iterable
 import duckdb
 
 from paragon_data.ingest.mturk_values import sql_macros, sql_time
-from paragon_data.ingest.parse import STAGE, StagedFile, stage_file
+from paragon_data.ingest.parse import STAGE, StagedFile, stage_file, stage_line_numbers
+from paragon_data.ingest.sources import store_source
 
 __all__ = ["FileSummary", "ingest_files", "ingest_file", "table_exists"]
 
@@ -63,11 +65,11 @@ class FileSummary:
     assignments_updated: int = 0
     assignments_unchanged: int = 0
     assignments_stale: int = 0
-    raw_rows_new: int = 0
     answers: int = 0  # answers of this file's assignments now in the answers table
     answers_new: int = 0
     quarantined: int = 0  # quarantine entries for this file's rows
     unparsed_values: int = 0  # non-empty times/rewards/rates that did not parse (kept raw)
+    stored_path: str = ""  # the workspace's byte-for-byte copy of the file
     seconds: float = 0.0
     notes: list[str] = field(default_factory=list)
 
@@ -96,13 +98,13 @@ def _col(columns: set[str], name: str) -> str:
     return f"nullif(trim({_ident(name)}), '')" if name in columns else "CAST(NULL AS VARCHAR)"
 
 
-def ingest_files(con: duckdb.DuckDBPyConnection, paths: Iterable[Path], root: Path | None = None) -> list[FileSummary]:
+def ingest_files(con: duckdb.DuckDBPyConnection, paths: Iterable[Path], root: Path) -> list[FileSummary]:
     """Ingest each file in its own transaction; stops at the first file that fails (earlier ones stay)."""
     return [ingest_file(con, Path(p), root=root) for p in paths]
 
 
-def ingest_file(con: duckdb.DuckDBPyConnection, path: Path, root: Path | None = None) -> FileSummary:
-    """Ingest one file in one transaction; on any error the database is as it was.
+def ingest_file(con: duckdb.DuckDBPyConnection, path: Path, root: Path) -> FileSummary:
+    """Ingest one file into the workspace at ``root`` in one transaction; on any error the database is as it was.
 
     Raises:
         IngestError: the file is malformed (names file, line and column).
@@ -113,8 +115,8 @@ def ingest_file(con: duckdb.DuckDBPyConnection, path: Path, root: Path | None = 
         # Staging and mapping only touch temporary tables: a failed read must not abort the
         # transaction, and DuckDB builds large temporary tables much faster outside one.
         staged = stage_file(con, path)
-        _build_rows(con, staged, set(staged.columns))
-        _build_pairs(con)
+        positions = _build_rows(con, staged, set(staged.columns))
+        _build_pairs(con, positions)
         con.execute("BEGIN TRANSACTION")
         try:
             summary = _load_staged(con, staged, root)
@@ -123,39 +125,35 @@ def ingest_file(con: duckdb.DuckDBPyConnection, path: Path, root: Path | None = 
             con.execute("ROLLBACK")
             raise
     finally:
-        for table in (STAGE, "ingest_rows", "ingest_pairs", "ingest_current", "ingest_mapped", "ingest_old_quarantine"):
+        for table in (
+            STAGE,
+            "ingest_rows",
+            "ingest_pairs",
+            "ingest_current",
+            "ingest_mapped",
+            "ingest_old_quarantine",
+            "ingest_lines",
+        ):
             con.execute(f"DROP TABLE IF EXISTS temp.{table}")
     summary.seconds = round(time.perf_counter() - started, 4)
     return summary
 
 
-def _display_path(path: Path, root: Path | None) -> str:
+def _display_path(path: Path, root: Path) -> str:
     path = path.resolve()
-    if root is not None:
-        try:
-            return path.relative_to(root.resolve()).as_posix()
-        except ValueError:
-            pass
-    return str(path)
+    try:
+        return path.relative_to(root.resolve()).as_posix()
+    except ValueError:
+        return str(path)
 
 
-def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path | None) -> FileSummary:
+def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path) -> FileSummary:
     now = datetime.now(timezone.utc).replace(tzinfo=None)
     summary = FileSummary(file=staged.name, sha256=staged.sha256, format=staged.format, rows=staged.n_rows)
     summary.notes.extend(staged.notes)
     summary.unparsed_values = con.execute("SELECT coalesce(sum(_unparsed), 0) FROM ingest_rows").fetchone()[0]
 
-    # Raw rows: the same row (any file) is stored once.
-    # The raw JSON stays in the staging table (copying it into ingest_rows would move the whole
-    # file once more); ingest_rows keeps its md5 and the staging rowid to join back.
-    summary.raw_rows_new = con.execute(
-        f"""INSERT INTO ingest_raw_rows
-           SELECT r._row_hash, ?, r._row_number, r._line_number, r.assignment_id, s._raw
-           FROM ingest_rows r JOIN {STAGE} s ON s.rowid = r._stage_rowid
-           WHERE r._row_number IN (SELECT min(_row_number) FROM ingest_rows GROUP BY _row_hash)
-             AND NOT EXISTS (SELECT 1 FROM ingest_raw_rows x WHERE x.row_hash = r._row_hash)""",
-        [staged.sha256],
-    ).fetchone()[0]
+    summary.stored_path = stored_path = store_source(root, staged.name, staged.sha256, staged.data)
 
     rank_new, rank_old = _STATUS_RANK.format("c.status"), _STATUS_RANK.format("a.status")
     con.execute(
@@ -184,7 +182,7 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path 
         f"""INSERT INTO assignment_history
            SELECT r.assignment_id,
                   coalesce(m.version, 0) + row_number() OVER (PARTITION BY r.assignment_id ORDER BY r._row_number),
-                  r._version, r._row_hash, r.status, r.approval_time, r.rejection_time, r.requester_feedback, ?,
+                  r._version, r.status, r.approval_time, r.rejection_time, r.requester_feedback, ?,
                   r._row_number, coalesce(c._outcome IN ('new', 'updated') AND c._row_number = r._row_number, false), ?
            FROM (SELECT * FROM ingest_rows
                  WHERE _row_number IN {_last_rows("assignment_id, _version")}) r
@@ -208,7 +206,7 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path 
                   requester_annotation, accept_time, submit_time, auto_approval_time, approval_time,
                   rejection_time, requester_feedback, work_time_seconds, lifetime_approval_rate,
                   lifetime_approved, lifetime_total, last30_approval_rate, last7_approval_rate, channel, source,
-                  n_pairs, _version, _row_hash, ?, _row_number, coalesce(_first_ingested_at, ?), ?
+                  n_pairs, _version, ?, _row_number, coalesce(_first_ingested_at, ?), ?
            FROM ingest_current WHERE _outcome IN ('new', 'updated')""",
         [staged.sha256, now, now],
     )
@@ -223,7 +221,7 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path 
     before = con.execute(f"SELECT count(*) FROM answers WHERE assignment_id IN {redo}").fetchone()[0]
     if before:
         con.execute(f"DELETE FROM answers WHERE assignment_id IN {redo}")
-    row_keys = "(SELECT 'row:' || _row_hash FROM ingest_rows WHERE assignment_id IS NULL)"
+    row_keys = "(SELECT 'row:' || _row_key FROM ingest_rows WHERE assignment_id IS NULL)"
     con.execute(
         f"""CREATE TEMP TABLE ingest_old_quarantine AS
             SELECT quarantine_key, position, quarantined_at FROM ingest_quarantine
@@ -235,34 +233,37 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path 
            SELECT p.assignment_id || '-' || CAST(p.position AS VARCHAR), p.assignment_id, p.position, p.task_id,
                   p.scene_id, p.batch_id, p.map_hit_id, p.worker_id, p.instruction, p.seconds, p.pasted, p.gold,
                   p.source, p.channel
-           FROM ingest_pairs p JOIN ingest_current c USING (assignment_id, _row_number)
+           FROM ingest_pairs p JOIN ingest_current c USING (_row_number)
            WHERE p.reason IS NULL AND c._outcome IN ('new', 'updated', 'unchanged')"""
     ).fetchone()[0]
     summary.answers_new = max(0, summary.answers - before)
-    con.execute(
-        """INSERT INTO ingest_quarantine
-           SELECT q.*, coalesce(o.quarantined_at, ?) FROM (
-               SELECT coalesce(p.assignment_id, 'row:' || p._row_hash) AS quarantine_key, p.position,
-                      p.assignment_id, p.task_id, p.reason, p._row_hash, ?, p._row_number, p._line_number
-               FROM ingest_pairs p LEFT JOIN ingest_current c USING (assignment_id, _row_number)
-               WHERE p.reason IS NOT NULL
-                 AND (p.assignment_id IS NULL OR c._outcome IN ('new', 'updated', 'unchanged'))
-               QUALIFY row_number() OVER (PARTITION BY coalesce(p.assignment_id, 'row:' || p._row_hash), p.position
-                                          ORDER BY p._row_number DESC) = 1) q
-           LEFT JOIN ingest_old_quarantine o USING (quarantine_key, position)""",
-        [now, staged.sha256],
-    )
+    if con.execute("SELECT count(*) FROM ingest_pairs WHERE reason IS NOT NULL").fetchone()[0]:
+        stage_line_numbers(con, staged, "ingest_lines")
+        con.execute(
+            """INSERT INTO ingest_quarantine
+               SELECT q.*, coalesce(o.quarantined_at, ?) FROM (
+                   SELECT coalesce(p.assignment_id, 'row:' || p._row_key) AS quarantine_key, p.position,
+                          p.assignment_id, p.task_id, p.reason, p._row_key, ?, p._row_number, l._line_number
+                   FROM ingest_pairs p LEFT JOIN ingest_current c USING (_row_number)
+                   JOIN ingest_lines l USING (_row_number)
+                   WHERE p.reason IS NOT NULL
+                     AND (p.assignment_id IS NULL OR c._outcome IN ('new', 'updated', 'unchanged'))
+                   QUALIFY row_number() OVER (PARTITION BY coalesce(p.assignment_id, 'row:' || p._row_key), p.position
+                                              ORDER BY p._row_number DESC) = 1) q
+               LEFT JOIN ingest_old_quarantine o USING (quarantine_key, position)""",
+            [now, staged.sha256],
+        )
     summary.quarantined = con.execute(
-        """SELECT count(*) FROM ingest_pairs p LEFT JOIN ingest_current c USING (assignment_id, _row_number)
+        """SELECT count(*) FROM ingest_pairs p LEFT JOIN ingest_current c USING (_row_number)
            WHERE p.reason IS NOT NULL AND (p.assignment_id IS NULL OR c._outcome IS NOT NULL)"""
     ).fetchone()[0]
 
     path = staged.path
     con.execute(
-        """INSERT INTO ingest_files VALUES (?, ?, ?, ?, ?, ?, ?, ?, 1, ?)
+        """INSERT INTO ingest_files VALUES (?, ?, ?, ?, ?, ?, ?, ?, 1, ?, ?)
            ON CONFLICT (file_sha256) DO UPDATE SET file_name = excluded.file_name, path = excluded.path,
                last_ingested_at = excluded.last_ingested_at, times_ingested = ingest_files.times_ingested + 1,
-               summary = excluded.summary""",
+               summary = excluded.summary, stored_path = excluded.stored_path""",
         [
             staged.sha256,
             staged.name,
@@ -273,6 +274,7 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path 
             now,
             now,
             json.dumps({k: v for k, v in summary.as_dict().items() if k not in ("notes", "seconds")}),
+            stored_path,
         ],
     )
     return summary
@@ -313,8 +315,13 @@ def _pair_positions(con: duckdb.DuckDBPyConnection, staged: StagedFile) -> list[
     return sorted(positions)
 
 
-def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set[str]) -> None:
-    """``ingest_rows``: one typed row per staged row, its hashes and its pairs (a list of structs)."""
+def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set[str]) -> list[int]:
+    """``ingest_rows``: one typed row per staged row, its version hash and its pairs; the pair positions k.
+
+    Pair k's fields are flat columns ``_p<k>_task`` (answer task id), ``_p<k>_input`` (Input task
+    id), ``_p<k>_text``, ``_p<k>_seconds``, ``_p<k>_pasted`` and ``_p<k>_given`` (the row has pair k
+    at all): plain column expressions, which DuckDB vectorises (a list of structs per row does not).
+    """
     c = lambda name: _col(columns, name)  # noqa: E731
     positions = _pair_positions(con, staged)
     fields = ["batch_id", "hit_id"] + [
@@ -324,9 +331,10 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
     if "Answer.taskAnswers" in columns:
         ta = _ident("Answer.taskAnswers")
         paths = "[" + ", ".join(_q(f"$[0].{f}") for f in fields) + "]"
+        # Anchored patterns look at the first characters only (trim would copy every answer).
         task_answers = (
-            f"CASE WHEN nullif(trim({ta}), '') IS NULL THEN NULL "
-            f"WHEN ltrim({ta})[1] = '{{' THEN '[' || {ta} || ']' ELSE {ta} END"
+            f"CASE WHEN regexp_matches({ta}, '^\\s*$') THEN NULL "
+            f"WHEN regexp_matches({ta}, '^\\s*\\{{') THEN '[' || {ta} || ']' ELSE {ta} END"
         )
         values = f"try(json_extract_string(_ta, {paths}))"
     else:
@@ -336,21 +344,32 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
         flat = _col(columns, f"Answer.{name}")
         return f"coalesce(nullif(_av[{index[name]}], ''), {flat})" if name in index else flat
 
-    pairs = ", ".join(
-        f"""{{'position': {k}, 'answer_task_id': nullif(trim({answer(f"task_id_{k}")}), ''),
-              'input_task_id': {c(f"Input.task_id_{k}")},
-              'instruction': coalesce(_av[{index[f"instruction_{k}"]}], {_raw_col(columns, f"Answer.instruction_{k}")}),
-              'seconds': TRY_CAST({answer(f"seconds_{k}")} AS DOUBLE),
-              'pasted': TRY_CAST({answer(f"pasted_{k}")} AS BOOLEAN)}}"""
-        for k in positions
+    pair_cols = []
+    for k in positions:
+        pair_cols += [
+            f"nullif(trim({answer(f'task_id_{k}')}), '') AS _p{k}_task",
+            f"{c(f'Input.task_id_{k}')} AS _p{k}_input",
+            f"coalesce(_av[{index[f'instruction_{k}']}], {_raw_col(columns, f'Answer.instruction_{k}')}) AS _p{k}_text",
+            f"TRY_CAST({answer(f'seconds_{k}')} AS DOUBLE) AS _p{k}_seconds",
+            f"TRY_CAST({answer(f'pasted_{k}')} AS BOOLEAN) AS _p{k}_pasted",
+        ]
+    given = [
+        f"(_p{k}_task IS NOT NULL OR nullif(_p{k}_text, '') IS NOT NULL OR _p{k}_input IS NOT NULL)" for k in positions
+    ]
+    pair_given = "".join(f", {g} AS _p{k}_given" for k, g in zip(positions, given))
+    n_given = " + ".join(f"CAST(_p{k}_given AS INTEGER)" for k in positions) or "0"
+    pair_names = "".join(
+        f", _p{k}_{f}" for k in positions for f in ("task", "input", "text", "seconds", "pasted", "given")
     )
-    pairs_expr = (
-        f"list_filter([{pairs}], lambda p: p.answer_task_id IS NOT NULL OR nullif(p.instruction, '') IS NOT NULL "
-        "OR p.input_task_id IS NOT NULL)"
-        if positions
-        else "CAST([] AS STRUCT(position INTEGER, answer_task_id VARCHAR, input_task_id VARCHAR, instruction VARCHAR, "
-        "seconds DOUBLE, pasted BOOLEAN)[])"
-    )
+    # What makes a version: the status, its times and feedback, and the answers as written.
+    # (The long taskAnswers JSON is hashed on its own: concatenating it first would copy it.)
+    answer_text = [f"md5({ta})"] if "Answer.taskAnswers" in columns else []
+    answer_text += [_ident(n) for n in staged.columns if n.startswith("Answer.") and n != "Answer.taskAnswers"]
+    answer_text += [_ident(f"Input.task_id_{k}") for k in positions if f"Input.task_id_{k}" in columns]
+    version_parts = [
+        c(n) for n in ("AssignmentStatus", "HITId", "WorkerId", *TIME_COLUMNS.values(), "RequesterFeedback")
+    ]
+    version = f"md5(concat_ws(chr(31), {', '.join(version_parts + answer_text)}))"
     time_exprs = []
     for dst, src in TIME_COLUMNS.items():
         samples = []
@@ -379,26 +398,14 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
         f"(coalesce(mturk_channel({c('RequesterAnnotation')}) = 'simulated', false) "
         f"OR coalesce(starts_with({c('WorkerId')}, 'SIM'), false))"
     )
-    version = (
-        "md5(concat_ws(chr(31), status, hit_id, worker_id, CAST(accept_time AS VARCHAR), CAST(submit_time AS VARCHAR), "
-        "CAST(approval_time AS VARCHAR), CAST(rejection_time AS VARCHAR), requester_feedback, "
-        "CAST(_pairs AS VARCHAR), _ta))"
-    )
+    every = ", ".join(_ident(n) for n in staged.columns)
     con.execute(
         f"""CREATE TEMP TABLE ingest_rows AS
-            WITH n AS (
-                -- Row and line numbers on a narrow projection: a window over every column would
-                -- materialise the whole file again.
-                SELECT rowid AS _rid, row_number() OVER (ORDER BY rowid) AS _rn,
-                       coalesce(_line, {staged.header_lines + 1} + coalesce(sum(1 + _nl) OVER (
-                           ORDER BY rowid ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING), 0)) AS _ln
-                FROM {STAGE}
-            ), s AS (
-                SELECT st.*, n._rid, n._rn, n._ln FROM {STAGE} st JOIN n ON n._rid = st.rowid
-            ), t AS (
-                SELECT CAST(_rn AS INTEGER) AS _row_number, CAST(_ln AS INTEGER) AS _line_number,
-                       _rid AS _stage_rowid, md5(_raw) AS _row_hash,
+            WITH t AS (
+                SELECT CAST(rowid + 1 AS INTEGER) AS _row_number,
                        {c("AssignmentId")} AS assignment_id, {c("HITId")} AS hit_id, {c("HITTypeId")} AS hit_type_id,
+                       -- a row without AssignmentId is known by the hash of its fields
+                       CASE WHEN {c("AssignmentId")} IS NULL THEN md5(concat_ws(chr(31), {every})) END AS _row_key,
                        {c("WorkerId")} AS worker_id, {c("AssignmentStatus")} AS status, {c("Title")} AS title,
                        mturk_reward({c("Reward")}) AS reward_usd, {c("RequesterAnnotation")} AS requester_annotation,
                        {times}, {c("RequesterFeedback")} AS requester_feedback,
@@ -415,24 +422,29 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
                        mturk_batch({c("RequesterAnnotation")}) AS _annotation_batch,
                        {c("Input.batch_id")} AS _input_batch, {c("Input.hit_id")} AS _input_hit,
                        {text_cols},
+                       {version} AS _version,
                        {task_answers} AS _ta,
                        {values} AS _av,
-                       * EXCLUDE (_raw, _line, _nl, _rid, _rn, _ln)
-                FROM s
+                       {every}
+                FROM {STAGE}
             ), u AS (
-                SELECT *, {pairs_expr} AS _pairs,
+                SELECT *, {", ".join(pair_cols) + "," if pair_cols else ""}
                        nullif(trim({answer("batch_id")}), '') AS _answer_batch,
                        nullif(trim({answer("hit_id")}), '') AS _answer_hit,
                        (_ta IS NOT NULL AND _av IS NULL) AS _task_answers_invalid
                 FROM t
+            ), v AS (
+                SELECT *{pair_given} FROM u
             )
-            SELECT _row_number, _line_number, _stage_rowid, _row_hash, assignment_id, hit_id, hit_type_id, worker_id,
+            SELECT _row_number, _row_key, assignment_id, hit_id, hit_type_id, worker_id,
                    status, title, reward_usd, requester_annotation, {", ".join(TIME_COLUMNS)}, requester_feedback,
                    work_time_seconds, lifetime_approval_rate, lifetime_approved, lifetime_total, last30_approval_rate,
                    last7_approval_rate, channel, source, _annotation_batch, _input_batch, _input_hit, _answer_batch,
-                   _answer_hit, _pairs, _task_answers_invalid, {unparsed} AS _unparsed, {version} AS _version
-            FROM u"""
+                   _answer_hit, _task_answers_invalid, {unparsed} AS _unparsed, _version, {n_given} AS _n_given
+                   {pair_names}
+            FROM v"""
     )
+    return positions
 
 
 def _raw_col(columns: set[str], name: str) -> str:
@@ -440,7 +452,7 @@ def _raw_col(columns: set[str], name: str) -> str:
     return _ident(name) if name in columns else "CAST(NULL AS VARCHAR)"
 
 
-def _build_pairs(con: duckdb.DuckDBPyConnection) -> None:
+def _build_pairs(con: duckdb.DuckDBPyConnection, positions: list[int]) -> None:
     """``ingest_pairs``: one row per (row, k) mapped to task and batch, or with the reason it is not."""
     has_units = table_exists(con, "hit_units")
     has_batches = table_exists(con, "hit_batches")
@@ -466,20 +478,26 @@ def _build_pairs(con: duckdb.DuckDBPyConnection) -> None:
         if has_units
         else ""
     )
+    common = (
+        "_row_number, _row_key, assignment_id, worker_id, source, channel, "
+        "coalesce(_answer_hit, _input_hit, hit_id) AS map_hit_id, "
+        "coalesce(_answer_batch, _input_batch, _annotation_batch) AS given_batch"
+    )
+    pairs = " UNION ALL ".join(
+        f"SELECT {common}, {k} AS position, _p{k}_task AS answer_task_id, _p{k}_input AS input_task_id, "
+        f"_p{k}_text AS instruction, _p{k}_seconds AS seconds, _p{k}_pasted AS pasted "
+        f"FROM ingest_rows WHERE _p{k}_given"
+        for k in positions
+    ) or (
+        f"SELECT {common}, 0 AS position, NULL::VARCHAR AS answer_task_id, NULL::VARCHAR AS input_task_id, "
+        "NULL::VARCHAR AS instruction, NULL::DOUBLE AS seconds, NULL::BOOLEAN AS pasted FROM ingest_rows WHERE false"
+    )
     con.execute(
         f"""CREATE TEMP TABLE ingest_pairs AS
             WITH units AS {units}, hit_batch AS {hit_batch},
-            p0 AS (
-                SELECT _row_number, _line_number, _row_hash, assignment_id, worker_id, source, channel,
-                       coalesce(_answer_hit, _input_hit, hit_id) AS map_hit_id,
-                       coalesce(_answer_batch, _input_batch, _annotation_batch) AS given_batch,
-                       unnest(_pairs) AS pair
-                FROM ingest_rows
-            ),
+            p0 AS ({pairs}),
             p AS (
-                SELECT p0.* EXCLUDE (pair, given_batch), pair.position AS position,
-                       pair.answer_task_id, pair.input_task_id, pair.instruction, pair.seconds, pair.pasted,
-                       coalesce(pair.answer_task_id, pair.input_task_id) AS task_id,
+                SELECT p0.* EXCLUDE (given_batch), coalesce(p0.answer_task_id, p0.input_task_id) AS task_id,
                        coalesce(given_batch, hb.batch_id) AS batch_id
                 FROM p0 LEFT JOIN hit_batch hb ON hb.hit_id = p0.map_hit_id
             )
@@ -501,11 +519,11 @@ def _build_pairs(con: duckdb.DuckDBPyConnection) -> None:
             LEFT JOIN tasks t ON t.task_id = p.task_id
             LEFT JOIN units u ON u.batch_id = p.batch_id AND u.task_id = p.task_id
             UNION ALL
-            SELECT _row_number, _line_number, _row_hash, assignment_id, worker_id, source, channel, hit_id,
+            SELECT _row_number, _row_key, assignment_id, worker_id, source, channel, hit_id,
                    0, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, false,
                    CASE WHEN assignment_id IS NULL THEN 'row has no AssignmentId'
                         WHEN _task_answers_invalid THEN 'Answer.taskAnswers is not valid JSON'
                         ELSE 'no paragon answer fields (task_id_k / instruction_k): not a paragon HIT' END
             FROM ingest_rows
-            WHERE assignment_id IS NULL OR _task_answers_invalid OR len(_pairs) = 0"""
+            WHERE assignment_id IS NULL OR _task_answers_invalid OR _n_given = 0"""
     )

@@ -11,7 +11,7 @@ Formats seen in real exports:
   and, for ApprovalTime, ``"2016-09-24 10:47:53 UTC"``; API dumps carry ISO 8601
   (``"2016-09-24T10:47:53Z"``, ``"2016-09-24 10:47:53+00:00"``). All are stored as UTC
   ``TIMESTAMP`` values; a zone abbreviation not in :data:`ZONE_OFFSETS` gives NULL (the raw
-  text is kept in ``ingest_raw_rows``).
+  text is kept in the stored source file).
 * rewards: ``"$0.20"`` -> 0.20 (USD).
 * approval rates: ``"100% (15/15)"`` -> (1.0, 15, 15); ``"0% (0/0)"`` -> (NULL, 0, 0), since
   MTurk prints 0% for a worker without history.

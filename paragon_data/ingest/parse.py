@@ -1,12 +1,10 @@
 """Readers of collected results: MTurk batch-results CSV, QuestionFormAnswers XML, API JSON dumps.
 
 Every reader *stages* one file into the temporary DuckDB table ``ingest_stage``: one row per
-source row in file order, every column as text under its original name, plus
-
-* ``_raw``: JSON object of every field as read, the lossless copy that goes to
-  ``ingest_raw_rows`` (for JSON dumps the assignment object itself);
-* ``_line``: the file line where the row starts, when the reader knows it (XML, JSON), else NULL;
-* ``_nl``: newlines inside the row's quoted fields (CSV), from which the loader numbers lines.
+source row in file order (``rowid`` 0, 1, ... is the row's place in the file), every column as
+text under its original name. XML and JSON rows add ``_line``, the file line where the row
+starts. The file itself is what is kept losslessly (``paragon_data.ingest.sources``); the stage
+is its parsed view, and reading a stored source again gives the same stage.
 
 Column names follow the batch-results CSV whatever the format (``AssignmentId``, ``WorkerId``,
 ``HITId``, ``AssignmentStatus``, ``SubmitTime``, ``Answer.<field>`` ...), so the loader has one
@@ -84,7 +82,9 @@ class StagedFile:
     columns: list[str]  # staged column names (original names; the header for a CSV)
     n_rows: int
     header_lines: int = 1  # lines before the first data row (CSV)
+    quoted_newlines: bool = False  # some field holds a newline (CSV): lines are not rows + header
     notes: list[str] = field(default_factory=list)
+    data: bytes = field(default=b"", repr=False)  # the file's bytes, as hashed (what is stored)
 
     @property
     def name(self) -> str:
@@ -115,15 +115,44 @@ def stage_file(con: duckdb.DuckDBPyConnection, path: Path) -> StagedFile:
         raise IngestError(str(path), None, None, f"cannot read: {error.strerror or error}") from error
     sha = hashlib.sha256(data).hexdigest()
     fmt = detect_format(path, data[:64])
+    staged = StagedFile(path=path, sha256=sha, format=fmt, columns=[], n_rows=0, data=data)
     if fmt == "results_csv":
-        columns, n_rows, header_lines, notes = _stage_csv(con, path, data)
+        _stage_csv(con, staged, data)
     else:
         rows = _xml_rows(path, data) if fmt == "question_form_answers_xml" else _json_rows(path, data)
-        columns, n_rows = _stage_python_rows(con, rows)
-        header_lines, notes = 0, []
-    return StagedFile(
-        path=path, sha256=sha, format=fmt, columns=columns, n_rows=n_rows, header_lines=header_lines, notes=notes
+        staged.columns, staged.n_rows = _stage_python_rows(con, rows)
+        staged.header_lines = 0
+    return staged
+
+
+def stage_line_numbers(con: duckdb.DuckDBPyConnection, staged: StagedFile, table: str) -> None:
+    """``table`` (temporary): ``_row_number, _line_number`` for every staged row.
+
+    Only built when a line must be reported (quarantine): CSV rows whose fields hold newlines
+    need a pass over every column, which ingesting a clean file should not pay for.
+    """
+    if "_line" in (c.lower() for c in _stage_columns(con)):
+        line = "_line"
+    elif not staged.quoted_newlines:
+        line = f"rowid + {staged.header_lines + 1}"
+    else:
+        newlines = " + ".join(
+            # strlen counts bytes: no UTF-8 decoding, and a newline is one byte.
+            f"coalesce(strlen({_ident(n)}) - strlen(replace({_ident(n)}, chr(10), '')), 0)"
+            for n in staged.columns
+        )
+        line = (
+            f"{staged.header_lines + 1} + coalesce(sum(1 + {newlines}) OVER "
+            "(ORDER BY rowid ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING), 0)"
+        )
+    con.execute(
+        f"CREATE OR REPLACE TEMP TABLE {table} AS "
+        f"SELECT CAST(rowid + 1 AS INTEGER) AS _row_number, CAST({line} AS INTEGER) AS _line_number FROM {STAGE}"
     )
+
+
+def _stage_columns(con: duckdb.DuckDBPyConnection) -> list[str]:
+    return [row[0] for row in con.execute(f"DESCRIBE {STAGE}").fetchall()]
 
 
 # --- text position helpers --------------------------------------------------------------------
@@ -233,7 +262,8 @@ def _diagnose_csv(path: Path, data: bytes, n_columns: int) -> IngestError | None
     return None
 
 
-def _stage_csv(con: duckdb.DuckDBPyConnection, path: Path, data: bytes) -> tuple[list[str], int, int, list[str]]:
+def _stage_csv(con: duckdb.DuckDBPyConnection, staged: StagedFile, data: bytes) -> None:
+    path = staged.path
     header = _header(path, data)
     names, notes = _unique_names(header)
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
@@ -250,27 +280,12 @@ def _stage_csv(con: duckdb.DuckDBPyConnection, path: Path, data: bytes) -> tuple
         f"read_csv({_sql_str(str(path))}, auto_detect=false, header=true, columns={columns}, delim=',', "
         "quote='\"', escape='\"', strict_mode=true, allow_quoted_nulls=false, encoding='utf-8'"
     )
-    # One pass: the raw JSON object (header names, file order) beside every column, and the
-    # newlines inside each row's fields (for line numbers, only when the file has any).
-    raw = "json_object(" + ", ".join(f"{_sql_str(h)}, {_ident(n)}" for h, n in zip(header, names)) + ")"
-    n_newlines = data.count(b"\n")
-    header_lines = 1 + sum(h.count("\n") for h in header)
-    simple = n_newlines - (1 if data.endswith(b"\n") else 0) - (header_lines - 1) <= 0
-    if simple:
-        newlines = "0"
-    else:
-        newlines = " + ".join(
-            # strlen counts bytes: no UTF-8 decoding, and a newline is one byte.
-            f"coalesce(strlen({_ident(n)}) - strlen(replace({_ident(n)}, chr(10), '')), 0)"
-            for n in names
-        )
-    select = (
-        f"SELECT CAST({raw} AS VARCHAR) AS _raw, CAST(NULL AS INTEGER) AS _line, CAST({newlines} AS INTEGER) AS _nl, *"
-    )
+    staged.header_lines = 1 + sum(h.count("\n") for h in header)
+    trailing = 1 if data.endswith(b"\n") else 0
+    staged.quoted_newlines = data.count(b"\n") - trailing - (staged.header_lines - 1) > 0
     con.execute(f"DROP TABLE IF EXISTS {STAGE}")
-    padded = False
     try:
-        con.execute(f"CREATE TEMP TABLE {STAGE} AS {select} FROM {source})")
+        con.execute(f"CREATE TEMP TABLE {STAGE} AS SELECT * FROM {source})")
     except duckdb.Error as error:
         text = str(error)
         short = re.search(r"Expected Number of Columns: (\d+) Found: (\d+)", text)
@@ -282,15 +297,13 @@ def _stage_csv(con: duckdb.DuckDBPyConnection, path: Path, data: bytes) -> tuple
         problem = _diagnose_csv(path, data, len(names))
         if problem:
             raise problem from error
-        padded = True
         try:
-            con.execute(f"CREATE TEMP TABLE {STAGE} AS {select} FROM {source}, null_padding=true, parallel=false)")
+            con.execute(f"CREATE TEMP TABLE {STAGE} AS SELECT * FROM {source}, null_padding=true, parallel=false)")
         except duckdb.Error as second:
             raise _duckdb_error(path, second) from second
-    if padded:
         notes.append("rows are shorter than the header (trailing fields left out): read as empty")
-    n_rows = con.execute(f"SELECT count(*) FROM {STAGE}").fetchone()[0]
-    return names, n_rows, header_lines, notes
+    staged.columns, staged.notes = names, notes
+    staged.n_rows = con.execute(f"SELECT count(*) FROM {STAGE}").fetchone()[0]
 
 
 def _duckdb_error(path: Path, error: duckdb.Error) -> IngestError:
@@ -304,13 +317,13 @@ def _duckdb_error(path: Path, error: duckdb.Error) -> IngestError:
 
 
 def _stage_python_rows(
-    con: duckdb.DuckDBPyConnection, rows: list[tuple[int, dict[str, str | None], str]]
+    con: duckdb.DuckDBPyConnection, rows: list[tuple[int, dict[str, str | None]]]
 ) -> tuple[list[str], int]:
-    """Stage (line, fields, raw JSON) rows; columns are the union of field names in first-seen order."""
+    """Stage (line, fields) rows; columns are the union of field names in first-seen order."""
     import pyarrow as pa
 
     names: dict[str, str] = {}
-    for _, fields, _ in rows:
+    for _, fields in rows:
         for name in fields:
             names.setdefault(name.lower(), name)
     columns = list(names.values())
@@ -319,10 +332,8 @@ def _stage_python_rows(
             columns.append(required)
     table = pa.table(
         {
-            "_raw": pa.array([raw for _, _, raw in rows], pa.string()),
-            "_line": pa.array([line for line, _, _ in rows], pa.int32()),
-            "_nl": pa.array([0] * len(rows), pa.int32()),
-            **{c: pa.array([fields.get(c) for _, fields, _ in rows], pa.string()) for c in columns},
+            "_line": pa.array([line for line, _ in rows], pa.int32()),
+            **{c: pa.array([fields.get(c) for _, fields in rows], pa.string()) for c in columns},
         }
     )
     con.execute(f"DROP TABLE IF EXISTS {STAGE}")
@@ -381,7 +392,7 @@ def _line_of(data_text: str, needle: str | None, default: int) -> int:
     return data_text.count("\n", 0, at) + 1 if at >= 0 else default
 
 
-def _xml_rows(path: Path, data: bytes) -> list[tuple[int, dict[str, str | None], str]]:
+def _xml_rows(path: Path, data: bytes) -> list[tuple[int, dict[str, str | None]]]:
     """Rows of an XML file: ``<Assignment>`` elements (API responses), else one bare QuestionFormAnswers.
 
     A bare QuestionFormAnswers document carries no ids: its AssignmentId is the file name's stem.
@@ -392,27 +403,24 @@ def _xml_rows(path: Path, data: bytes) -> list[tuple[int, dict[str, str | None],
     except ET.ParseError as error:
         line, column = error.position
         raise IngestError(str(path), line, column + 1, f"malformed XML: {error}") from error
-    rows: list[tuple[int, dict[str, str | None], str]] = []
+    rows: list[tuple[int, dict[str, str | None]]] = []
     assignments = [el for el in root.iter() if _local(el.tag) == "Assignment"]
     if assignments:
         for element in assignments:
             fields: dict[str, str | None] = {}
-            raw: dict[str, Any] = {}
             for child in element:
                 name = _local(child.tag)
                 value = child.text or ""
-                raw[name] = value
                 if name == "Answer":
                     fields.update(parse_question_form_answers(value, f"{path} (Answer of an Assignment)"))
                 else:
                     fields[name] = value
-            rows.append((_line_of(text, fields.get("AssignmentId"), 1), fields, json.dumps(raw, ensure_ascii=False)))
+            rows.append((_line_of(text, fields.get("AssignmentId"), 1), fields))
     elif _local(root.tag) == "QuestionFormAnswers":
         fields = {"AssignmentId": path.stem, **_answers_of(root)}
         fields.setdefault("HITId", fields.get("Answer.hit_id"))
         fields.setdefault("WorkerId", fields.get("Answer.worker_id"))
-        raw_doc = {"AssignmentId": path.stem, "QuestionFormAnswers": text}
-        rows.append((1, fields, json.dumps(raw_doc, ensure_ascii=False)))
+        rows.append((1, fields))
     else:
         raise IngestError(
             str(path), 1, 1, f"XML root <{_local(root.tag)}>: expected QuestionFormAnswers or Assignment elements"
@@ -442,7 +450,7 @@ def _iter_assignments(document: Any) -> Iterable[dict[str, Any]]:
             yield document
 
 
-def _json_rows(path: Path, data: bytes) -> list[tuple[int, dict[str, str | None], str]]:
+def _json_rows(path: Path, data: bytes) -> list[tuple[int, dict[str, str | None]]]:
     """Rows of a ``list_assignments_for_hit`` dump: one response, a list of pages or of assignments, or JSONL."""
     text = _decode(path, data)
     try:
@@ -460,7 +468,7 @@ def _json_rows(path: Path, data: bytes) -> list[tuple[int, dict[str, str | None]
                     raise IngestError(str(path), number, inner.colno, f"malformed JSON: {inner.msg}") from inner
         else:
             raise IngestError(str(path), error.lineno, error.colno, f"malformed JSON: {error.msg}") from error
-    rows: list[tuple[int, dict[str, str | None], str]] = []
+    rows: list[tuple[int, dict[str, str | None]]] = []
     for assignment in _iter_assignments(documents):
         fields: dict[str, str | None] = {}
         for key, value in assignment.items():
@@ -475,7 +483,7 @@ def _json_rows(path: Path, data: bytes) -> list[tuple[int, dict[str, str | None]
             else:
                 fields[key] = None if value is None else str(value)
         line = _line_of(text, assignment.get("AssignmentId"), 1)
-        rows.append((line, fields, json.dumps(assignment, ensure_ascii=False, default=str)))
+        rows.append((line, fields))
     if not rows:
         raise IngestError(str(path), 1, 1, "no assignments found (expected list_assignments_for_hit output)")
     return rows

@@ -12,18 +12,13 @@ CREATE TABLE IF NOT EXISTS ingest_files (
     first_ingested_at TIMESTAMP NOT NULL,
     last_ingested_at  TIMESTAMP NOT NULL,
     times_ingested  INTEGER NOT NULL,
-    summary         JSON NOT NULL          -- counts of the last ingest of this content
+    summary         JSON NOT NULL,         -- counts of the last ingest of this content
+    stored_path     VARCHAR                -- the file itself, byte for byte: ingest/sources/<sha256>/<name>
 );
-
--- Every source row, losslessly: all columns as read (raw JSON object, file order) + provenance.
-CREATE TABLE IF NOT EXISTS ingest_raw_rows (
-    row_hash        VARCHAR NOT NULL,      -- md5 of raw: the same row seen again (any file) is stored once
-    file_sha256     VARCHAR NOT NULL,
-    row_number      INTEGER NOT NULL,      -- 1-based data row of the file (the header is row 0)
-    line_number     INTEGER NOT NULL,      -- line of the file where the row starts (quoted newlines counted)
-    assignment_id   VARCHAR,
-    raw             JSON NOT NULL
-);
+-- Every source row is kept losslessly in its stored file; the database refers to a row by
+-- (file_sha256, row_number), row_number 1-based (the header is row 0). paragon_data.ingest.sources
+-- reads rows back. (Workspaces made before schema 2 also keep an ingest_raw_rows table of raw
+-- JSON rows, which sources reads for files ingested then.)
 
 -- One row per assignment (keyed by MTurk's AssignmentId): the current version, typed.
 CREATE TABLE IF NOT EXISTS assignments (
@@ -52,8 +47,7 @@ CREATE TABLE IF NOT EXISTS assignments (
     source          VARCHAR NOT NULL,      -- human | simulated
     n_pairs         INTEGER NOT NULL,      -- answers (pairs k) mapped from the row
     version_hash    VARCHAR NOT NULL,      -- md5 of status, times, feedback and answers: what makes a version
-    row_hash        VARCHAR NOT NULL,      -- the ingest_raw_rows row of this version
-    file_sha256     VARCHAR NOT NULL,
+    file_sha256     VARCHAR NOT NULL,      -- the source row of this version
     row_number      INTEGER NOT NULL,
     first_ingested_at TIMESTAMP NOT NULL,
     updated_at      TIMESTAMP NOT NULL
@@ -64,7 +58,6 @@ CREATE TABLE IF NOT EXISTS assignment_history (
     assignment_id   VARCHAR NOT NULL,
     version         INTEGER NOT NULL,
     version_hash    VARCHAR NOT NULL,
-    row_hash        VARCHAR NOT NULL,
     status          VARCHAR,
     approval_time   TIMESTAMP,
     rejection_time  TIMESTAMP,
@@ -100,7 +93,7 @@ CREATE TABLE IF NOT EXISTS ingest_quarantine (
     assignment_id   VARCHAR,
     task_id         VARCHAR,
     reason          VARCHAR NOT NULL,
-    row_hash        VARCHAR NOT NULL,
+    row_hash        VARCHAR,               -- md5 of the fields of a row without AssignmentId (its key)
     file_sha256     VARCHAR NOT NULL,
     row_number      INTEGER NOT NULL,
     line_number     INTEGER NOT NULL,
@@ -234,3 +227,9 @@ WHERE d.decision = 'approve';
 -- What the model stage reads: approved human instructions with their split.
 CREATE OR REPLACE VIEW human_instructions AS
 SELECT * FROM collected_instructions WHERE source = 'human';
+
+-- Schema 1 -> 2: raw rows live in the stored files; the per-row hash columns are gone.
+ALTER TABLE ingest_files ADD COLUMN IF NOT EXISTS stored_path VARCHAR;
+ALTER TABLE assignments DROP COLUMN IF EXISTS row_hash;
+ALTER TABLE assignment_history DROP COLUMN IF EXISTS row_hash;
+ALTER TABLE ingest_quarantine ALTER COLUMN row_hash DROP NOT NULL;

@@ -147,6 +147,18 @@ def test_an_interrupted_run_resumes_to_the_same_weights(ws: Workspace, clip: Pat
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
+def test_a_time_budget_stops_with_a_checkpoint_and_resume_continues(ws: Workspace, clip: Path) -> None:
+    recipe = tiny_recipe(clip, name="tinytime", max_steps=4, checkpoint_every=10)
+    limited = recipe.with_overrides(max_minutes=1e-6)  # spent by the first step
+    first = train(ws, limited, progress=False)
+    assert first.out_of_time and first.step == 1 and first.checkpoint.name == "step-00000001.pt"
+    with ws.connect(read_only=True) as con:
+        status = con.execute("SELECT status FROM training_runs WHERE run_id = ?", [first.run_id]).fetchone()[0]
+    assert status == "time_limit"
+    rest = train(ws, recipe, resume=True, progress=False)  # the budget is not part of the run's identity
+    assert rest.run_id == first.run_id and (rest.start_step, rest.step) == (1, 4) and not rest.out_of_time
+
+
 def test_validation_keeps_the_best_checkpoint_and_can_stop_early(ws: Workspace, clip: Path) -> None:
     recipe = tiny_recipe(clip, name="tinyval", max_steps=6, eval_every=1, patience=1, checkpoint_every=10)
     recipe = Recipe(name=recipe.name, data=type(recipe.data)(val_fraction=0.3), train=recipe.train, model=recipe.model)

@@ -222,7 +222,7 @@ def test_assignment_without_mappable_answers_is_reviewed(ws, tmp_path) -> None:
 
     fixture = Path(__file__).resolve().parents[1] / "fixtures" / "ingest" / "real_batch_results_transcribe_2015.csv"
     with ws.connect() as con:
-        ingest_file(con, fixture)
+        ingest_file(con, fixture, root=ws.root)
     run_qc(ws, QCConfig())
     decisions = decisions_of(ws)
     assert len(decisions) == 6

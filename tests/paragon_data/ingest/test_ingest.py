@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 from paragon_data.cli import app
 from paragon_data.ingest.load import ingest_file
 from paragon_data.ingest.parse import IngestError
+from paragon_data.ingest.sources import source_rows
 from tests.paragon_data.ingest.helpers import (
     BATCH,
     Assignment,
@@ -25,7 +26,7 @@ from tests.paragon_data.ingest.helpers import (
 )
 
 FIXTURES = Path(__file__).resolve().parents[2] / "fixtures" / "ingest"
-INGEST_TABLES = ("ingest_files", "ingest_raw_rows", "assignments", "assignment_history", "answers", "ingest_quarantine")
+INGEST_TABLES = ("ingest_files", "assignments", "assignment_history", "answers", "ingest_quarantine")
 QUIRKY = [
     "Put the red mug to the left of the blue bowl, please — merci 🙂",
     'Move the "yellow" duck next to the white plate,\r\nthen stop',
@@ -55,6 +56,13 @@ def ingest(workspace, path):
         return ingest_file(con, path, root=workspace.root)
 
 
+def raw_rows(workspace, file_name: str) -> dict[int, dict]:
+    """Every stored source row of the ingested file ``file_name``: {row_number: {column: value}}."""
+    with workspace.connect(read_only=True) as con:
+        sha, n = con.execute("SELECT file_sha256, n_rows FROM ingest_files WHERE file_name = ?", [file_name]).fetchone()
+        return source_rows(workspace, con, sha, list(range(1, n + 1)))
+
+
 def quirky_rows() -> list[Assignment]:
     return [Assignment("Q1", "W9", 1, [(0, QUIRKY[0], 31.5), (1, QUIRKY[1], 40.0), (2, QUIRKY[2], 22.0)])]
 
@@ -62,10 +70,11 @@ def quirky_rows() -> list[Assignment]:
 @pytest.mark.parametrize("flatten", [False, True], ids=["taskAnswers", "flattened"])
 def test_quirks_bom_crlf_multiline_emoji_cjk_both_time_formats(ws, tmp_path, flatten) -> None:
     rows = quirky_rows() + [Assignment("Q2", "W9", 2, [(3, "Put the brown teddy bear in front of the box.", 9.0)],
-                                       status="Approved")]  # fmt: skip
+                                       status="Approved"),
+                            Assignment("Q3", "W9", 3, [(999, "Put the mug on a task we lack", 9.0)])]  # fmt: skip
     path = write(tmp_path / "quirky.csv", results_csv(rows, flatten=flatten, bom=True))
     summary = ingest(ws, path)
-    assert (summary.assignments_new, summary.answers, summary.quarantined) == (2, 4, 0)
+    assert (summary.assignments_new, summary.answers, summary.quarantined) == (3, 4, 1)
     assert summary.unparsed_values == 0
     with ws.connect(read_only=True) as con:
         texts = [
@@ -83,8 +92,8 @@ def test_quirks_bom_crlf_multiline_emoji_cjk_both_time_formats(ws, tmp_path, fla
         seconds = con.execute("SELECT seconds FROM answers WHERE assignment_id = 'Q1' ORDER BY position").fetchall()
         assert [s[0] for s in seconds] == [31.5, 40.0, 22.0]
         # Line numbers count the quoted newline of Q1's flattened answer (JSON escapes it as \r\n).
-        lines = dict(con.execute("SELECT assignment_id, line_number FROM ingest_raw_rows").fetchall())
-        assert lines == {"Q1": 2, "Q2": 4 if flatten else 3}
+        lines = con.execute("SELECT assignment_id, row_number, line_number FROM ingest_quarantine").fetchall()
+        assert lines == [("Q3", 3, 5 if flatten else 4)]
 
 
 def test_raw_rows_are_lossless_with_unknown_columns(ws, tmp_path) -> None:
@@ -94,9 +103,9 @@ def test_raw_rows_are_lossless_with_unknown_columns(ws, tmp_path) -> None:
     text[0] += ',"Answer.comment","Input.extra_field"'
     text[1] += ',"great HIT, thanks","x,y"'
     path = write(tmp_path / "extra.csv", ("\r\n".join(text) + "\r\n").encode())
-    ingest(ws, path)
-    with ws.connect(read_only=True) as con:
-        raw = json.loads(con.execute("SELECT raw FROM ingest_raw_rows").fetchone()[0])
+    summary = ingest(ws, path)
+    assert ws.resolve(summary.stored_path).read_bytes() == path.read_bytes()  # the file, byte for byte
+    raw = raw_rows(ws, "extra.csv")[1]
     original = next(csv.DictReader(io.StringIO("\n".join(text))))
     assert raw == original
     assert list(raw)[-2:] == ["Answer.comment", "Input.extra_field"]
@@ -119,14 +128,15 @@ def test_real_exports_are_kept_raw_and_quarantined(ws) -> None:
                 records.append(record)
                 line = reader.line_num + 1
         with ws.connect(read_only=True) as con:
-            stored = con.execute(
-                "SELECT r.raw, r.line_number FROM ingest_raw_rows r JOIN ingest_files f USING (file_sha256) "
-                "WHERE f.file_name = ? ORDER BY r.row_number",
+            lines = con.execute(
+                "SELECT q.line_number FROM ingest_quarantine q JOIN ingest_files f USING (file_sha256) "
+                "WHERE f.file_name = ? ORDER BY q.row_number",
                 [name],
             ).fetchall()
-        assert [s[1] for s in stored] == starts
-        for (raw, _), record in zip(stored, records):
-            values = json.loads(raw)
+        assert [line for (line,) in lines] == starts
+        stored = raw_rows(ws, name)
+        assert list(stored) == list(range(1, n + 1))
+        for values, record in zip(stored.values(), records):
             assert list(values) == header
             # every field as in the file; fields a short row leaves out (trailing Approve/Reject) are null
             assert [values[h] for h in header[: len(record)]] == record
@@ -151,10 +161,10 @@ def test_real_exports_are_kept_raw_and_quarantined(ws) -> None:
 def test_reingest_same_and_overlapping_files_add_nothing(ws, tmp_path) -> None:
     rows = good_assignments()
     first = write(tmp_path / "first.csv", results_csv(rows[:5]))
-    ingest(ws, first)
+    first_summary = ingest(ws, first)
     before = snapshot(ws)
     again = ingest(ws, first)
-    assert again.assignments_new == 0 and again.answers_new == 0 and again.raw_rows_new == 0
+    assert again.assignments_new == 0 and again.answers_new == 0 and again.stored_path == first_summary.stored_path
     after = snapshot(ws)
     assert {k: v for k, v in after.items() if k != "ingest_files"} == {
         k: v for k, v in before.items() if k != "ingest_files"
@@ -163,7 +173,8 @@ def test_reingest_same_and_overlapping_files_add_nothing(ws, tmp_path) -> None:
     overlap = write(tmp_path / "overlap.csv", results_csv(rows[3:]))
     summary = ingest(ws, overlap)
     assert (summary.assignments_new, summary.assignments_unchanged) == (3, 2)
-    assert count(ws, "assignments") == 8 and count(ws, "answers") == 24 and count(ws, "ingest_raw_rows") == 8
+    assert count(ws, "assignments") == 8 and count(ws, "answers") == 24
+    assert len(list((ws.root / "ingest" / "sources").iterdir())) == 2  # each content stored once
     assert count(ws, "assignment_history") == 8
 
 
@@ -330,10 +341,14 @@ def test_api_json_dump_and_question_form_answers_xml(ws, tmp_path) -> None:
         row = con.execute(
             "SELECT submit_time, auto_approval_time, channel, source FROM assignments WHERE assignment_id = 'API1'"
         ).fetchone()
-        raw = json.loads(con.execute("SELECT raw FROM ingest_raw_rows WHERE assignment_id = 'API1'").fetchone()[0])
         texts = con.execute("SELECT text FROM answers WHERE assignment_id = 'API1' ORDER BY position").fetchall()
     assert row[0] == datetime(2026, 3, 1, 10, 5) and row[1] is not None and row[2:] == ("mturk", "human")
-    assert raw["Answer"] == answer_xml and texts[0][0].endswith("☕")
+    assert texts[0][0].endswith("☕")
+    raw = raw_rows(ws, "list_assignments_for_hit.json")[1]
+    assert raw["AssignmentId"] == "API1" and raw["Answer.taskAnswers"] == _task_answers(
+        1, [(0, "Put the mug left of the bowl ☕"), (1, "Put the duck near the plate")]
+    )
+    assert json.loads(ws.resolve(summary.stored_path).read_text())["Assignments"][0]["Answer"] == answer_xml
     # A bare QuestionFormAnswers file: the AssignmentId is the file name.
     xml = QFA.format(answers=escape(_task_answers(2, [(3, "Put the teddy bear in front of the box")])))
     summary = ingest(ws, write(tmp_path / "3XMLASSIGNMENT.xml", xml.encode()))
@@ -365,3 +380,37 @@ def test_cli_ingest_prints_a_summary(ws, tmp_path) -> None:
     assert "2 new" in result.output and "6 new answers" in result.output
     missing = CliRunner().invoke(app, ["ingest", "-w", str(ws.root), str(tmp_path / "nope.csv")])
     assert missing.exit_code == 2 and "no such file" in missing.output
+
+
+def test_schema_1_workspace_is_migrated_and_keeps_its_raw_rows(ws, tmp_path) -> None:
+    """A workspace from before schema 2 (raw JSON rows, row_hash columns) opens, ingests and still
+    writes decisions from the raw rows it kept."""
+    from paragon_data.config import QCConfig
+    from paragon_data.qc import run_qc, write_decisions
+    from paragon_data.workspace import open_workspace
+
+    rows = good_assignments(n_hits=1, workers=("W1",))
+    ingest(ws, write(tmp_path / "old.csv", results_csv(rows)))
+    raw = json.dumps({**raw_rows(ws, "old.csv")[1], "Input.legacy_only": "kept"})
+    with ws.connect() as con:  # make it look like schema 1: no stored copy, raw JSON rows instead
+        sha = con.execute("SELECT file_sha256 FROM ingest_files").fetchone()[0]
+        con.execute("UPDATE ingest_files SET stored_path = NULL")
+        con.execute(
+            "CREATE TABLE ingest_raw_rows (row_hash VARCHAR NOT NULL, file_sha256 VARCHAR NOT NULL, "
+            "row_number INTEGER NOT NULL, line_number INTEGER NOT NULL, assignment_id VARCHAR, raw JSON NOT NULL)"
+        )
+        con.execute("INSERT INTO ingest_raw_rows VALUES ('h', ?, 1, 2, ?, ?)", [sha, rows[0].assignment_id, raw])
+        con.execute("ALTER TABLE assignments ADD COLUMN row_hash VARCHAR DEFAULT 'h'")
+        con.execute("ALTER TABLE assignment_history ADD COLUMN row_hash VARCHAR DEFAULT 'h'")
+        con.execute("UPDATE schema_info SET value = '1' WHERE key = 'schema_version'")
+    ws = open_workspace(ws.root)
+    with ws.connect(read_only=True) as con:
+        assert "row_hash" not in {r[0] for r in con.execute("DESCRIBE assignments").fetchall()}
+        assert con.execute("SELECT value FROM schema_info WHERE key = 'schema_version'").fetchone()[0] == "2"
+    summary = ingest(ws, write(tmp_path / "new.csv", results_csv(good_assignments("B", n_hits=1, workers=("W2",)))))
+    assert summary.assignments_new == 1
+    run_qc(ws, QCConfig())
+    written = write_decisions(ws, tmp_path / "upload.csv", include_decided=True)
+    upload = list(csv.DictReader(open(written["mturk"], encoding="utf-8", newline="")))
+    assert len(upload) == 2 and "Input.legacy_only" in upload[0]
+    assert {u["AssignmentId"]: u["Input.legacy_only"] for u in upload}[rows[0].assignment_id] == "kept"
