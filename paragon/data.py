@@ -100,11 +100,15 @@ class DataSelection:
         source: ``template``, ``human``, ``collected``, ``simulated`` or another
             ``instructions.source`` (module doc).
         limit: at most this many examples (the first by task id), 0 = all.
+        exclude_hit_scenes: leave out every scene with a task in a HIT batch: structured
+            pretraining then never sees a scene that human instructions are collected for, so
+            the human test measures generalisation to unseen scenes.
     """
 
     split: str | None = "train"
     source: str = "template"
     limit: int = 0
+    exclude_hit_scenes: bool = False
 
     def __post_init__(self) -> None:
         if self.limit < 0:
@@ -117,7 +121,7 @@ class DataSelection:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "DataSelection":
-        return cls(**{k: data[k] for k in ("split", "source", "limit") if k in data})
+        return cls(**{k: data[k] for k in ("split", "source", "limit", "exclude_hit_scenes") if k in data})
 
 
 @dataclass(frozen=True)
@@ -275,6 +279,11 @@ def _instruction_rows(con: duckdb.DuckDBPyConnection, selection: DataSelection) 
     if selection.split is not None:
         sql = f"SELECT * FROM ({sql}) WHERE split = ?"
         params = [*params, selection.split]
+    if selection.exclude_hit_scenes and _table_exists(con, "hit_units"):
+        sql = (
+            f"SELECT s.* FROM ({sql}) s JOIN tasks t USING (task_id) WHERE t.scene_id NOT IN "
+            "(SELECT x.scene_id FROM hit_units u JOIN tasks x USING (task_id))"
+        )
     rows = con.execute(f"SELECT * FROM ({sql}) ORDER BY 2, 1", params).fetchall()
     if selection.limit:
         rows = rows[: selection.limit]

@@ -73,6 +73,7 @@ class DataRecipe:
     split: str = "train"
     source: str = "template"
     limit: int = 0
+    exclude_hit_scenes: bool = False
     val_split: str = ""
     val_fraction: float = 0.0
 
@@ -84,12 +85,19 @@ class DataRecipe:
         self.selection()
 
     def selection(self) -> DataSelection:
-        return DataSelection(split=None if self.split == "all" else self.split, source=self.source, limit=self.limit)
+        return DataSelection(
+            split=None if self.split == "all" else self.split,
+            source=self.source,
+            limit=self.limit,
+            exclude_hit_scenes=self.exclude_hit_scenes,
+        )
 
     def val_selection(self) -> DataSelection | None:
         if not self.val_split:
             return None
-        return DataSelection(split=self.val_split, source=self.source, limit=0)
+        return DataSelection(
+            split=self.val_split, source=self.source, limit=0, exclude_hit_scenes=self.exclude_hit_scenes
+        )
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,20 @@ def test_human_source_reads_ingests_view(tmp_path: Path, ws: Workspace) -> None:
     assert len(human) + len(load_examples(other, split="train", source="human")) == len(load_examples(other, None))
 
 
+def test_pretraining_can_leave_out_the_scenes_of_hit_batches(tmp_path: Path, ws: Workspace) -> None:
+    other = copy_workspace(ws.root, tmp_path / "ws")
+    every = load_selection(other, DataSelection(split="train"))
+    collected = every[0].task
+    with other.connect() as con:  # one task of the first scene goes into a HIT batch
+        con.execute(
+            "INSERT INTO hit_units VALUES ('b1-h00001', 'b1', 1, ?, false, 'a.jpg', 'b.jpg')", [collected.task_id]
+        )
+    kept = load_selection(other, DataSelection(split="train", exclude_hit_scenes=True))
+    assert kept and all(ex.task.scene_id != collected.scene_id for ex in kept)
+    assert len(kept) == len(every) - sum(ex.task.scene_id == collected.scene_id for ex in every)
+    assert len(load_selection(other, DataSelection(split="train"))) == len(every)  # off by default
+
+
 def test_normalise_and_denormalise_are_inverse() -> None:
     bounds = (-0.4, 0.4, -0.27, 0.3)
     corners = np.array([[-0.4, -0.27], [0.4, 0.3], [0.0, 0.015]])
