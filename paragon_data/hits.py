@@ -172,9 +172,14 @@ def _box(values: Sequence[Any]) -> tuple[int, int, int, int] | None:
     return None if values[0] is None else (int(values[0]), int(values[1]), int(values[2]), int(values[3]))
 
 
-def uncollected_tasks(con) -> list[Candidate]:
-    """Every task with both images that no batch holds yet, in task_id order."""
-    rows = con.execute(_CANDIDATES_SQL).fetchall()
+def uncollected_tasks(con, split: str | None = None) -> list[Candidate]:
+    """Every task with both images that no batch holds yet (of structured ``split`` only, when
+    given), in task_id order."""
+    sql, params = _CANDIDATES_SQL, []
+    if split is not None:
+        sql = sql.replace("WHERE t.task_id NOT IN", "WHERE t.split = ? AND t.task_id NOT IN")
+        params = [split]
+    rows = con.execute(sql, params).fetchall()
     return [
         Candidate(
             task_id=r[0],
@@ -560,6 +565,7 @@ def build_batch(
     n_tasks: int,
     out: Path | None = None,
     now: datetime | None = None,
+    split: str | None = None,
 ) -> BatchSummary:
     """Make a batch of ``n_tasks`` uncollected tasks; see the module docstring.
 
@@ -569,6 +575,8 @@ def build_batch(
         n_tasks: pairs in the batch, a multiple of ``config.pairs_per_hit``.
         out: the batch folder (default ``<workspace>/hits/<batch_id>``); must not exist.
         now: creation time (UTC), for reproducible tests.
+        split: draw tasks of this structured split only (``train``: the human test then shares no
+            held-out colour or comp* signature with the structured test); None = any.
 
     Raises:
         HitsError: too few uncollected tasks, a task count that does not fill whole HITs, an
@@ -578,7 +586,7 @@ def build_batch(
     created = (now or _now()).replace(tzinfo=None)
     rng = np.random.default_rng([config.seed, n_tasks, config.pairs_per_hit])
     with ws.connect() as con:
-        candidates = uncollected_tasks(con)
+        candidates = uncollected_tasks(con, split)
         gold_requested = int(config.gold_fraction * n_tasks + 0.5)  # half up
         gold, others = choose_tasks(candidates, n_tasks, gold_requested, rng)
         hits = deal_into_hits(gold, others, config.pairs_per_hit, rng)

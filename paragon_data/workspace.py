@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import resources
@@ -25,6 +26,7 @@ CONFIG_NAME = "paragon.toml"
 DB_NAME = "paragon.duckdb"
 FOLDERS = ("images", "hits", "checkpoints", "reports", "cache", "logs")
 SCHEMA_VERSION = "2"
+LOCK_WAIT_S = 120.0  # how long a command waits for another process's hold on the database
 
 
 class WorkspaceError(RuntimeError):
@@ -58,13 +60,36 @@ class Workspace:
         return self.resolve(path).relative_to(self.root).as_posix()
 
     @contextmanager
-    def connect(self, read_only: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
-        """A connection to the workspace database, closed on exit."""
-        con = duckdb.connect(str(self.db_path), read_only=read_only)
+    def connect(self, read_only: bool = False, wait_s: float = LOCK_WAIT_S) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A connection to the workspace database, closed on exit.
+
+        DuckDB lets one process at a time open the file; paragon's commands hold it only for
+        short statements, so a second command (two trainings, a report during a run) waits up
+        to ``wait_s`` seconds for the other to let go before it gives up.
+        """
+        con = _connect_waiting(self.db_path, read_only, wait_s)
         try:
             yield con
         finally:
             con.close()
+
+
+def _connect_waiting(path: Path, read_only: bool, wait_s: float) -> duckdb.DuckDBPyConnection:
+    deadline = time.monotonic() + wait_s
+    delay = 0.05
+    while True:
+        try:
+            return duckdb.connect(str(path), read_only=read_only)
+        except duckdb.IOException as error:
+            if "lock" not in str(error).lower():
+                raise
+            if time.monotonic() >= deadline:
+                raise WorkspaceError(
+                    f"{path} is held by another process for more than {wait_s:g} s ({error}); "
+                    "wait for it to finish or stop it"
+                ) from error
+            time.sleep(delay)
+            delay = min(1.0, delay * 2)
 
 
 def init_workspace(root: Path) -> Workspace:

@@ -42,6 +42,9 @@ def make_hits(
     out: Annotated[
         Optional[Path], typer.Option("--out", "-o", help="Batch folder to create (default: WS/hits/<batch_id>).")
     ] = None,
+    split: Annotated[
+        str, typer.Option("--split", help="Draw tasks of this structured split only: train, test or all.")
+    ] = "all",
 ) -> None:
     """Make a HIT batch from tasks not yet in any batch: MTurk layout, input CSV, HTMLQuestion XML, preview."""
     from paragon_data.hits import build_batch
@@ -49,6 +52,9 @@ def make_hits(
     ws = load_workspace(workspace)
     if tasks < 1:
         err_console.print("[bold red]error:[/] --tasks N is required (the number of pairs in the batch)")
+        raise typer.Exit(code=EXIT_USAGE)
+    if split not in ("train", "test", "all"):
+        err_console.print(f"[bold red]error:[/] --split {escape(split)}: expected train, test or all")
         raise typer.Exit(code=EXIT_USAGE)
     with user_errors():
         config = with_overrides(
@@ -61,7 +67,7 @@ def make_hits(
             seconds_per_pair=seconds_per_pair,
             seed=seed,
         )
-        summary = build_batch(ws, config, tasks, out=out)
+        summary = build_batch(ws, config, tasks, out=out, split=None if split == "all" else split)
     cost = summary.cost
     console.print(
         f"batch {summary.batch_id}: {summary.n_hits} HITs x {config.pairs_per_hit} pairs, "

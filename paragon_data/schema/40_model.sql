@@ -13,7 +13,7 @@ CREATE TABLE IF NOT EXISTS training_runs (
     created_at        TIMESTAMP NOT NULL,
     updated_at        TIMESTAMP NOT NULL,
     last_step         INTEGER NOT NULL,
-    status            VARCHAR NOT NULL         -- 'running', 'finished', 'stopped_early'
+    status            VARCHAR NOT NULL         -- 'running', 'finished', 'stopped_early', 'time_limit'
 );
 
 CREATE TABLE IF NOT EXISTS training_log (

@@ -476,6 +476,22 @@ def test_cli_make_hits_prints_the_cost_and_warns_under_the_fair_rate(fresh: Work
         assert message in " ".join(result.output.split()), (bad, result.output)
 
 
+def test_cli_make_hits_can_draw_from_one_structured_split(fresh: Workspace, tmp_path: Path) -> None:
+    with fresh.connect(read_only=True) as con:
+        n_train = con.execute("SELECT count(*) FROM tasks WHERE split = 'train'").fetchone()[0]
+    n = n_train - n_train % 3
+    args = ["make-hits", "-w", str(fresh.root), "--pairs-per-hit", "3", "--assignments", "1", "--split", "train"]
+    result = runner.invoke(app, [*args, "--tasks", str(n), "--out", str(tmp_path / "train-batch")])
+    assert result.exit_code == 0, result.output
+    with fresh.connect(read_only=True) as con:
+        splits = con.execute("SELECT DISTINCT t.split FROM hit_units u JOIN tasks t USING (task_id)").fetchall()
+    assert splits == [("train",)]
+    again = runner.invoke(app, [*args, "--tasks", "3", "--out", str(tmp_path / "more")])
+    assert again.exit_code == 2 and "not in a batch yet" in " ".join(again.output.split())
+    bad = runner.invoke(app, [*args[:-1], "validation", "--tasks", "3"])
+    assert bad.exit_code == 2 and "expected train, test or all" in bad.output
+
+
 def _merge(extra: list[str]) -> list[str]:
     """Default flags with ``extra`` taking precedence (Typer keeps the last of a repeated option)."""
     return ["--pairs-per-hit", "3", *extra]

@@ -58,3 +58,27 @@ def test_paths_from_data_cannot_leave_the_workspace(tmp_path: Path) -> None:
     for bad in ("../outside.jpg", "/etc/passwd", "images/../../x"):
         with pytest.raises(WorkspaceError, match="outside the workspace"):
             ws.resolve(bad)
+
+
+def test_a_second_process_waits_for_the_database_then_says_who_holds_it(make_workspace) -> None:
+    import subprocess
+    import sys
+    import time
+
+    from paragon_data.workspace import WorkspaceError
+
+    ws = make_workspace()
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import duckdb, sys, time; c = duckdb.connect(sys.argv[1]); print('held', flush=True); "
+         "time.sleep(2); c.close()", str(ws.db_path)],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(WorkspaceError, match="held by another process"):
+        with ws.connect(wait_s=0.2):
+            pass
+    started = time.monotonic()
+    with ws.connect(read_only=True) as con:  # waits for the holder to let go
+        assert con.execute("SELECT count(*) FROM schema_info").fetchone()[0] >= 1
+    assert time.monotonic() - started > 0.5
+    holder.wait(timeout=10)

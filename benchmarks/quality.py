@@ -1,0 +1,115 @@
+"""Benchmark: the model's quality with the CPU recipe, and the no-soft-parsing ablation beside it.
+
+    python benchmarks/quality.py --workspace WS [--minutes 45] [--steps 2000] [--recipe pretrain]
+                                 [--repeats 3] [--eval-limit 0] [--out quality.json]
+
+``WS`` is a generated workspace (issue 5 asks for at least 20K structured tasks:
+``paragon-data generate -w WS --scenes 32000 --workers 2 --width 320 --height 240``). The script
+
+1. trains two runs side by side, one CPU thread each, with ``paragon-data train``: the recipe as
+   shipped (``quality-main``) and the same recipe with ``model.soft_parsing=false``
+   (``quality-no-soft-parsing``), each stopped after ``--minutes`` of training
+   (``train.max_minutes``; the cosine schedule spans ``--steps``, which should end near that
+   time); feature caching happens before the clock starts and is timed on its own;
+2. evaluates both on the structured test split (``--repeats`` forward passes with different
+   seeds);
+
+and prints one JSON object (also written to ``--out``): per run the training steps, examples,
+samples/s, feature-caching and training seconds, and success per category (single / comp /
+comp*, each without and with ambiguity) with its spread over repeats. Targets (issue 5): at least
+85% single, 80% comp and 75% comp* without ambiguity, within 5 points with ambiguity, and the
+ablation at least 10 points lower on comp*.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from paragon.data import DataSelection  # noqa: E402
+from paragon.evaluation import evaluate  # noqa: E402
+from paragon_data.workspace import open_workspace  # noqa: E402
+
+RUNS = {"quality-main": [], "quality-no-soft-parsing": ["--set", "model.soft_parsing=false"]}
+CELLS = tuple(f"{c}/{a}" for c in ("single", "comp", "comp*") for a in ("unambiguous", "ambiguous"))
+
+
+def train_side_by_side(workspace: Path, recipe: str, minutes: float, steps: int) -> dict[str, dict]:
+    """Both runs at once, one thread each; each run's command line output and wall time."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    procs = {}
+    for name, extra in RUNS.items():
+        command = [
+            sys.executable, "-m", "paragon_data", "train", "-w", str(workspace), "--recipe", recipe,
+            "--run-name", name, "--max-steps", str(steps), "--set", "train.num_threads=1",
+            "--set", f"train.max_minutes={minutes}", "--no-progress", *extra,
+        ]  # fmt: skip
+        log = open(workspace / "logs" / f"{name}.log", "w", encoding="utf-8")
+        procs[name] = (subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), log, time.time())
+    out = {}
+    for name, (proc, log, started) in procs.items():
+        code = proc.wait()
+        log.close()
+        text = (workspace / "logs" / f"{name}.log").read_text(encoding="utf-8")
+        if code != 0:
+            raise SystemExit(f"training {name} failed (exit {code}):\n{text[-3000:]}")
+        out[name] = {"wall_s": round(time.time() - started, 1), "output": text.strip().splitlines()[-2:]}
+    return out
+
+
+def run_facts(workspace: Path, name: str) -> dict:
+    """Steps, examples and timings of a finished run, from the workspace's tables."""
+    ws = open_workspace(workspace)
+    with ws.connect(read_only=True) as con:
+        step, status, n = con.execute(
+            "SELECT last_step, status, n_examples FROM training_runs WHERE run_id = ?", [name]
+        ).fetchone()
+        seconds, sps = con.execute(
+            "SELECT max(elapsed_s), avg(samples_per_s) FROM training_log WHERE run_id = ? AND phase = 'train'", [name]
+        ).fetchone()
+    return {"steps": step, "status": status, "examples": n, "train_s": round(seconds or 0, 1), "samples_per_s": sps}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workspace", type=Path, required=True)
+    parser.add_argument("--recipe", default="pretrain")
+    parser.add_argument("--minutes", type=float, default=45.0)
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--eval-limit", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args()
+    workspace = args.workspace.resolve()
+    result: dict = {"recipe": args.recipe, "minutes": args.minutes, "steps_planned": args.steps, "runs": {}}
+    with open_workspace(workspace).connect(read_only=True) as con:
+        result["tasks"] = dict(con.execute("SELECT split, count(*) FROM tasks GROUP BY 1").fetchall())
+    trained = train_side_by_side(workspace, args.recipe, args.minutes, args.steps)
+    ws = open_workspace(workspace)
+    for name in RUNS:
+        facts = {**run_facts(workspace, name), **trained[name]}
+        evaluation = evaluate(ws, name, DataSelection(split="test", limit=args.eval_limit), repeats=args.repeats)
+        by_cell = {m.group_name: m for m in evaluation.metrics if m.group_kind == "cell"}
+        facts["test_examples"] = evaluation.n_examples
+        facts["success"] = {
+            cell: {"pct": round(100 * by_cell[cell].success, 1), "std": round(100 * by_cell[cell].success_std, 1),
+                   "n": by_cell[cell].n_examples}
+            for cell in CELLS if cell in by_cell
+        }  # fmt: skip
+        facts["eval_s"] = round(evaluation.seconds, 1)
+        result["runs"][name] = facts
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n", encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()
