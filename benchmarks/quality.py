@@ -6,12 +6,14 @@
 ``WS`` is a generated workspace (issue 5 asks for at least 20K structured tasks:
 ``paragon-data generate -w WS --scenes 32000 --workers 2 --width 320 --height 240``). The script
 
-1. trains two runs side by side, one CPU thread each, with ``paragon-data train``: the recipe as
+1. fills the feature cache (spaCy parses, text embeddings, image crops) for the training and
+   test examples, timed on its own;
+2. trains two runs side by side, one CPU thread each, with ``paragon-data train``: the recipe as
    shipped (``quality-main``) and the same recipe with ``model.soft_parsing=false``
    (``quality-no-soft-parsing``), each stopped after ``--minutes`` of training
    (``train.max_minutes``; the cosine schedule spans ``--steps``, which should end near that
-   time); feature caching happens before the clock starts and is timed on its own;
-2. evaluates both on the structured test split (``--repeats`` forward passes with different
+   time);
+3. evaluates both on the structured test split (``--repeats`` forward passes with different
    seeds);
 
 and prints one JSON object (also written to ``--out``): per run the training steps, examples,
@@ -33,8 +35,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from paragon.cache import Encoders  # noqa: E402
 from paragon.data import DataSelection  # noqa: E402
 from paragon.evaluation import evaluate  # noqa: E402
+from paragon.training import load_recipe, prepare_examples  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
 RUNS = {"quality-main": [], "quality-no-soft-parsing": ["--set", "model.soft_parsing=false"]}
@@ -64,6 +68,19 @@ def train_side_by_side(workspace: Path, recipe: str, minutes: float, steps: int)
     return out
 
 
+def fill_feature_cache(workspace: Path, recipe: str) -> dict:
+    """Parse, embed and crop the training and test examples once, before the two runs start
+    (they share the cache; filling it from both at once would race)."""
+    started = time.perf_counter()
+    config = load_recipe(recipe).model_config()
+    encoders = Encoders(config)
+    ws = open_workspace(workspace)
+    train = prepare_examples(ws, load_recipe(recipe).data.selection(), encoders)
+    test = prepare_examples(ws, DataSelection(split="test"), encoders)
+    seconds = round(time.perf_counter() - started, 1)
+    return {"train_examples": len(train), "test_examples": len(test), "seconds": seconds}
+
+
 def run_facts(workspace: Path, name: str) -> dict:
     """Steps, examples and timings of a finished run, from the workspace's tables."""
     ws = open_workspace(workspace)
@@ -91,6 +108,7 @@ def main() -> None:
     result: dict = {"recipe": args.recipe, "minutes": args.minutes, "steps_planned": args.steps, "runs": {}}
     with open_workspace(workspace).connect(read_only=True) as con:
         result["tasks"] = dict(con.execute("SELECT split, count(*) FROM tasks GROUP BY 1").fetchall())
+    result["feature_cache"] = fill_feature_cache(workspace, args.recipe)
     trained = train_side_by_side(workspace, args.recipe, args.minutes, args.steps)
     ws = open_workspace(workspace)
     for name in RUNS:

@@ -6,8 +6,9 @@ init -> generate -> make-hits -> simulate-workers -> ingest -> qc -> split -> tr
 ``OUT/demo.json`` records the settings and each stage's wall time.
 
 The defaults (``DemoConfig``) fit a 2-core machine in a few minutes: 300 small scenes (320x240),
-one HIT batch over every task with three simulated workers per HIT, a small model (16 particles,
-4 GNN iterations) pretrained briefly on the templated instructions and fine-tuned on the
+one HIT batch over half of the structured train tasks with three simulated workers per HIT, a
+small model (16 particles, 4 GNN iterations) pretrained briefly on the templated instructions of
+the other scenes (the pretraining recipe leaves HIT scenes out) and fine-tuned on the
 simulated crowd's approved instructions (people and the simulated crowd: ``source = 'collected'``,
 since a demo has no people), both checkpoints evaluated on the structured test and on the human
 test split. The numbers of so short a run say that the loop works, not how good the model is.
@@ -50,7 +51,7 @@ class DemoConfig:
     width: int = 320
     height: int = 240
     generate_workers: int = 2
-    hit_tasks: int = 0  # pairs in the HIT batch; 0 = every generated task, in whole HITs
+    hit_tasks: int = 0  # pairs in the HIT batch (train-split tasks); 0 = half of them, in whole HITs
     pairs_per_hit: int = 5
     assignments: int = 3
     crowd_workers: int = 24
@@ -273,15 +274,15 @@ def _make_hits(ws: Workspace, config: DemoConfig, state: dict[str, Any]) -> tupl
         state["batch"] = found
         return f"batch {found[0]} already made", True
     with ws.connect(read_only=True) as con:
-        available = len(uncollected_tasks(con))
-    wanted = min(config.hit_tasks or available, available)
+        available = len(uncollected_tasks(con, "train"))
+    wanted = min(config.hit_tasks or available // 2, available)
     n = wanted - wanted % config.pairs_per_hit
     if n < config.pairs_per_hit:
         raise ValueError(f"only {available} tasks to put in HITs: generate more scenes (--scenes)")
     hits = with_overrides(
         ws.config.hits, pairs_per_hit=config.pairs_per_hit, assignments=config.assignments, seed=config.seed
     )
-    summary = build_batch(ws, hits, n)
+    summary = build_batch(ws, hits, n, split="train")
     state["batch"] = (summary.batch_id, summary.folder)
     return (
         f"batch {summary.batch_id}: {summary.n_hits} HITs x {config.pairs_per_hit} pairs, {summary.n_gold} gold",
