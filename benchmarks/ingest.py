@@ -42,16 +42,10 @@ from ingest_baseline import agreement, same_job_baseline  # noqa: E402
 
 from paragon_data.config import QCConfig  # noqa: E402
 from paragon_data.ingest.load import ingest_file  # noqa: E402
+from paragon_data.mturk_format import RESULT_COLUMNS  # noqa: E402
 from paragon_data.qc import run_qc  # noqa: E402
 from paragon_data.workspace import init_workspace  # noqa: E402
 
-RESULT_COLUMNS = (
-    "HITId", "HITTypeId", "Title", "Description", "Keywords", "Reward", "CreationTime", "MaxAssignments",
-    "RequesterAnnotation", "AssignmentDurationInSeconds", "AutoApprovalDelayInSeconds", "Expiration",
-    "NumberOfSimilarHITs", "LifetimeInSeconds", "AssignmentId", "WorkerId", "AssignmentStatus", "AcceptTime",
-    "SubmitTime", "AutoApprovalTime", "ApprovalTime", "RejectionTime", "RequesterFeedback", "WorkTimeInSeconds",
-    "LifetimeApprovalRate", "Last30DaysApprovalRate", "Last7DaysApprovalRate",
-)  # fmt: skip
 KINDS = ("mug", "bowl", "plate", "duck", "block", "cup", "box", "can", "cone", "ball")
 COLOURS = ("red", "green", "blue", "yellow", "silver", "white", "black", "brown", "purple", "orange")
 PHRASES = ("to the left of", "to the right of", "in front of", "behind", "next to", "near")

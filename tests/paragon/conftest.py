@@ -21,6 +21,14 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
+@pytest.fixture(scope="session")
+def clip(tmp_path_factory: pytest.TempPathFactory):
+    """A tiny random CLIP text encoder saved as a local model directory (no download)."""
+    from tests.paragon.workspaces import tiny_clip_dir
+
+    return tiny_clip_dir(tmp_path_factory.getbasetemp())
+
+
 @pytest.fixture
 def config():
     return small_config()

@@ -7,7 +7,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from paragon.data import DataSelection, load_examples
@@ -17,27 +16,13 @@ from paragon.training import train
 from paragon_data.cli import app
 from paragon_data.programs import Program, success
 from paragon_data.workspace import Workspace
-from tests.paragon.workspaces import copy_workspace, generated_source, tiny_clip_dir, tiny_model, tiny_recipe
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny models run faster on one thread than on two contended ones."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+from tests.paragon.workspaces import copy_workspace, generated_source, tiny_model, tiny_recipe
 
 
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
     base = tmp_path_factory.getbasetemp()
     return copy_workspace(generated_source(base), tmp_path_factory.mktemp("evaluation") / "ws")
-
-
-@pytest.fixture(scope="module")
-def clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tiny_clip_dir(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(scope="module")

@@ -15,18 +15,9 @@ from typer.testing import CliRunner
 from paragon_data.cli import app
 from paragon_data.report import ReportError, resolve_runs, write_report
 from paragon_data.workspace import Workspace
+from tests.browser import launch, needs_chromium
 from tests.paragon_data.demo_workspace import copy_demo, demo_run
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 HOSTILE = '<script>window.pwned = 1</script><img src=x onerror="window.pwned=2"> put the mug & "the" <b>plate</b>'
 
 
@@ -167,16 +158,14 @@ def test_worker_text_is_escaped_and_nothing_is_fetched(report, hostile: str) -> 
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(  # CI installs chromium (.ci/run), so there a missing browser fails instead of skipping
-    not Path(CHROMIUM).exists() and not os.environ.get("CI"), reason="needs Debian's chromium at /usr/bin/chromium"
-)
+@needs_chromium
 def test_report_renders_in_headless_chromium(report, tmp_path: Path) -> None:
     from playwright import sync_api as playwright
 
     os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
     screenshot = tmp_path / "report.png"
     with playwright.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        browser = launch(p)
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 1000})
             requests: list[str] = []
