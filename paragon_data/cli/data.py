@@ -1,4 +1,4 @@
-"""``ingest``, ``qc``, ``workers``, ``decisions``, ``split``, ``export``: collected data into a dataset."""
+"""``ingest``, ``raw``, ``qc``, ``workers``, ``decisions``, ``split``, ``export``: collected data into a dataset."""
 
 from __future__ import annotations
 
@@ -48,6 +48,39 @@ def ingest(
                 console.print(f"  note: {s.unparsed_values} time/reward/rate values did not parse (kept raw)")
             if s.quarantined:
                 console.print("  see: SELECT reason, count(*) FROM ingest_quarantine GROUP BY 1", highlight=False)
+
+
+def raw(
+    assignment_ids: Annotated[list[str], typer.Argument(help="AssignmentIds to show.")],
+    workspace: WorkspaceOption = Path("."),
+) -> None:
+    """Print every source row seen for each assignment, from the stored files, as JSON lines.
+
+    One line per version (``assignment_history``): the file, row, status and every column of the
+    row as it was read, unknown ones included.
+    """
+    import json
+
+    from paragon_data.ingest.sources import source_rows
+
+    ws = load_workspace(workspace)
+    with ws.connect(read_only=True) as con, user_errors():
+        for assignment_id in assignment_ids:
+            versions = con.execute(
+                """SELECT h.version, h.file_sha256, f.file_name, h.row_number, h.status, h.applied
+                   FROM assignment_history h JOIN ingest_files f USING (file_sha256)
+                   WHERE h.assignment_id = ? ORDER BY h.version""",
+                [assignment_id],
+            ).fetchall()
+            if not versions:
+                err_console.print(f"[bold red]error:[/] no assignment {escape(assignment_id)} was ingested")
+                raise typer.Exit(code=EXIT_USAGE)
+            for version, sha, name, row_number, status, applied in versions:
+                fields = source_rows(ws, con, sha, [row_number]).get(row_number, {})
+                record = {"assignment_id": assignment_id, "version": version, "status": status, "applied": applied,
+                          "file": name, "file_sha256": sha, "row_number": row_number, "row": fields}  # fmt: skip
+                # json.dumps escapes control characters: worker text cannot drive the terminal
+                typer.echo(json.dumps(record, ensure_ascii=False))
 
 
 def qc(

@@ -18,7 +18,7 @@ from pathlib import Path
 import duckdb
 
 from paragon_data.ingest.parse import STAGE, stage_file
-from paragon_data.workspace import Workspace, atomic_write_bytes
+from paragon_data.workspace import Workspace, WorkspaceError, atomic_write_bytes
 
 __all__ = ["SOURCES", "store_source", "source_rows"]
 
@@ -42,7 +42,7 @@ def source_rows(
     """Rows ``row_numbers`` (1-based) of an ingested file: {row_number: {column: value}}, in file order.
 
     Raises:
-        FileNotFoundError: the stored copy is gone and no older raw-row table has the rows.
+        WorkspaceError: the stored copy is gone and no older raw-row table has the rows.
     """
     found = con.execute("SELECT stored_path FROM ingest_files WHERE file_sha256 = ?", [file_sha256]).fetchone()
     stored = workspace.resolve(found[0]) if found and found[0] else None
@@ -51,7 +51,10 @@ def source_rows(
     legacy = _legacy_rows(con, file_sha256, row_numbers)
     if legacy or not row_numbers:
         return legacy
-    raise FileNotFoundError(f"the stored copy of ingested file {file_sha256[:12]} is missing ({found and found[0]})")
+    raise WorkspaceError(
+        f"the stored copy of ingested file {file_sha256[:12]} is missing ({found and found[0]}): "
+        "its raw rows cannot be read; ingest the original file again to restore it"
+    )
 
 
 def _read_stored(path: Path, row_numbers: list[int]) -> dict[int, dict[str, str | None]]:

@@ -414,3 +414,26 @@ def test_schema_1_workspace_is_migrated_and_keeps_its_raw_rows(ws, tmp_path) -> 
     upload = list(csv.DictReader(open(written["mturk"], encoding="utf-8", newline="")))
     assert len(upload) == 2 and "Input.legacy_only" in upload[0]
     assert {u["AssignmentId"]: u["Input.legacy_only"] for u in upload}[rows[0].assignment_id] == "kept"
+
+
+def test_cli_raw_prints_each_version_of_an_assignment_from_the_stored_file(ws, tmp_path) -> None:
+    rows = good_assignments(n_hits=1, workers=("W1",))
+    rows[0].extra = {"RequesterFeedback": "\x1b[31mred\x1b[0m"}  # worker-side text with terminal escapes
+    ingest(ws, write(tmp_path / "submitted.csv", results_csv(rows)))
+    rows[0].status = "Approved"
+    ingest(ws, write(tmp_path / "approved.csv", results_csv(rows)))
+    runner = CliRunner()
+    result = runner.invoke(app, ["raw", "-w", str(ws.root), rows[0].assignment_id])
+    assert result.exit_code == 0, result.output
+    lines = [json.loads(line) for line in result.output.splitlines()]
+    assert [(r["version"], r["status"], r["file"]) for r in lines] == [
+        (1, "Submitted", "submitted.csv"),
+        (2, "Approved", "approved.csv"),
+    ]
+    assert lines[1]["row"]["AssignmentStatus"] == "Approved" and "\x1b" not in result.output
+    (stored,) = [p for p in (ws.root / "ingest" / "sources").rglob("approved.csv")]
+    stored.unlink()
+    gone = runner.invoke(app, ["raw", "-w", str(ws.root), rows[0].assignment_id])
+    assert gone.exit_code == 2 and "stored copy" in gone.output
+    missing = runner.invoke(app, ["raw", "-w", str(ws.root), "NOPE"])
+    assert missing.exit_code == 2 and "no assignment NOPE" in missing.output
