@@ -35,6 +35,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import torch  # noqa: E402
+
 from paragon.cache import Encoders  # noqa: E402
 from paragon.data import DataSelection  # noqa: E402
 from paragon.evaluation import evaluate  # noqa: E402
@@ -110,6 +112,8 @@ def main() -> None:
         result["tasks"] = dict(con.execute("SELECT split, count(*) FROM tasks GROUP BY 1").fetchall())
     result["feature_cache"] = fill_feature_cache(workspace, args.recipe)
     trained = train_side_by_side(workspace, args.recipe, args.minutes, args.steps)
+    # One thread: on 2 busy cores torch's two threads were 3-5x slower than one (measured here).
+    torch.set_num_threads(1)
     ws = open_workspace(workspace)
     for name in RUNS:
         facts = {**run_facts(workspace, name), **trained[name]}
