@@ -48,7 +48,7 @@ import torch
 from paragon.parsing import batch_parses
 from paragon_data.camera import TABLE_TOP_Z, Camera
 from paragon_data.relations import Frame, Layout
-from paragon_data.workspace import Workspace
+from paragon_data.workspace import Workspace, table_exists
 
 HUMAN_VIEW = "human_instructions"  # ingest's approved instructions written by people, with their split
 COLLECTED_VIEW = "collected_instructions"  # every approved collected instruction (people and simulated)
@@ -227,11 +227,6 @@ class Example:
         return self.task.split
 
 
-def _table_exists(con: duckdb.DuckDBPyConnection, name: str) -> bool:
-    row = con.execute("SELECT count(*) FROM information_schema.tables WHERE table_name = ?", [name]).fetchone()
-    return bool(row and row[0])
-
-
 def count_instructions(workspace: Workspace, selection: DataSelection) -> int:
     """How many examples a selection holds (0 when, e.g., no human instructions are ingested yet)."""
     with workspace.connect(read_only=True) as con:
@@ -243,7 +238,7 @@ def count_instructions(workspace: Workspace, selection: DataSelection) -> int:
 
 def _collected_query(con: duckdb.DuckDBPyConnection, view: str, source: str | None) -> tuple[str, list[Any]]:
     """SELECT (instruction_id, task_id, text, source, split) from one of ingest's views."""
-    if not _table_exists(con, view):
+    if not table_exists(con, view):
         raise ValueError(
             f"no collected instructions in this workspace (view {view} is missing): "
             "collect and ingest them first (paragon-data ingest, qc, split)"
@@ -262,7 +257,7 @@ def _instruction_rows(con: duckdb.DuckDBPyConnection, selection: DataSelection) 
     """(instruction_id, task_id, text, source, split) of the selection, ordered by task and id."""
     source = selection.source
     collected_sources: set[str] = set()
-    if source not in ("template", "human", "collected") and _table_exists(con, COLLECTED_VIEW):
+    if source not in ("template", "human", "collected") and table_exists(con, COLLECTED_VIEW):
         collected_sources = {r[0] for r in con.execute(f"SELECT DISTINCT source FROM {COLLECTED_VIEW}").fetchall()}
     if source == "human":
         sql, params = _collected_query(con, HUMAN_VIEW, None)
@@ -279,7 +274,7 @@ def _instruction_rows(con: duckdb.DuckDBPyConnection, selection: DataSelection) 
     if selection.split is not None:
         sql = f"SELECT * FROM ({sql}) WHERE split = ?"
         params = [*params, selection.split]
-    if selection.exclude_hit_scenes and _table_exists(con, "hit_units"):
+    if selection.exclude_hit_scenes and table_exists(con, "hit_units"):
         sql = (
             f"SELECT s.* FROM ({sql}) s JOIN tasks t USING (task_id) WHERE t.scene_id NOT IN "
             "(SELECT x.scene_id FROM hit_units u JOIN tasks x USING (task_id))"

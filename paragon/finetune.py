@@ -38,7 +38,7 @@ from paragon.training import (
     train,
     workspace_path,
 )
-from paragon_data.workspace import Workspace
+from paragon_data.workspace import Workspace, table_exists
 
 COLLECTED_SOURCES = ("human", "collected", "simulated")
 DONE = ("finished", "stopped_early")
@@ -59,11 +59,6 @@ class FinetuneResult:
     notes: list[str] = field(default_factory=list)
 
 
-def _table_exists(con: Any, name: str) -> bool:
-    row = con.execute("SELECT count(*) FROM information_schema.tables WHERE table_name = ?", [name]).fetchone()
-    return bool(row and row[0])
-
-
 def check_collected_data(workspace: Workspace, recipe: Recipe) -> tuple[int, int, list[str]]:
     """(training examples, validation examples, notes) of a fine-tuning recipe, or a clear error.
 
@@ -74,7 +69,7 @@ def check_collected_data(workspace: Workspace, recipe: Recipe) -> tuple[int, int
     notes: list[str] = []
     if data.source in COLLECTED_SOURCES:
         with workspace.connect(read_only=True) as con:
-            has_split = _table_exists(con, "human_split_scenes") and bool(
+            has_split = table_exists(con, "human_split_scenes") and bool(
                 con.execute("SELECT count(*) FROM human_split_scenes").fetchone()[0]
             )
             by_source = (
@@ -84,7 +79,7 @@ def check_collected_data(workspace: Workspace, recipe: Recipe) -> tuple[int, int
                         [data.split],
                     ).fetchall()
                 )
-                if has_split and _table_exists(con, "collected_instructions")
+                if has_split and table_exists(con, "collected_instructions")
                 else {}
             )
         if not has_split:

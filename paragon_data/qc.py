@@ -62,7 +62,7 @@ import duckdb
 from paragon_data.catalog import KINDS, PALETTE
 from paragon_data.config import QCConfig, as_dict
 from paragon_data.instructions import plural
-from paragon_data.workspace import Workspace, WorkspaceError
+from paragon_data.workspace import Workspace, WorkspaceError, table_exists
 
 __all__ = ["QCResult", "run_qc", "ENGLISH_WORDS", "RELATION_WORDS", "target_terms", "batch_examples", "normalise"]
 
@@ -148,7 +148,7 @@ def batch_examples(con: duckdb.DuckDBPyConnection, workspace: Workspace) -> list
     Read from the batch folder's ``batch.json`` ("example": {"text", "bad": [{"text"}]}); a batch
     whose manifest is gone falls back to ``paragon_data.hits.EXAMPLE``, the example every HIT shows.
     """
-    if not _exists(con, "hit_batches"):
+    if not table_exists(con, "hit_batches"):
         return []
     out: list[tuple[str, str]] = []
     fallback: dict[str, Any] | None = None
@@ -194,14 +194,6 @@ class QCResult:
     seconds: float
     flags: dict[str, int]  # failures per rule
     model_checkpoint: str | None = None
-
-
-def _exists(con: duckdb.DuckDBPyConnection, name: str) -> bool:
-    return bool(
-        con.execute(
-            "SELECT count(*) FROM information_schema.tables WHERE table_name = ? AND table_schema = 'main'", [name]
-        ).fetchone()[0]
-    )
 
 
 def _list(values: list[str] | tuple[str, ...]) -> str:
@@ -428,9 +420,10 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     near, copy = config.near_duplicate_jaccard, config.copy_example_jaccard
     con.execute(
         """CREATE TEMP TABLE qc_words AS
-           SELECT aid, answer_id, worker_id, batch_id, hash(task_id) AS task_h, hash(norm) AS norm_h,
-                  list_distinct(tokens) AS words, len(list_distinct(tokens)) AS n
-           FROM qc_base WHERE norm <> ''"""
+           SELECT *, len(words) AS n FROM (
+               SELECT aid, answer_id, worker_id, batch_id, hash(task_id) AS task_h, hash(norm) AS norm_h,
+                      list_distinct(tokens) AS words
+               FROM qc_base WHERE norm <> '')"""
     )
     con.execute(
         f"""CREATE TEMP TABLE qc_near AS

@@ -51,7 +51,7 @@ import numpy as np
 
 from paragon_data import __version__
 from paragon_data.charts import Bar, Series, bar_chart, line_chart
-from paragon_data.workspace import Workspace, atomic_write_text
+from paragon_data.workspace import Workspace, atomic_write_text, table_exists
 
 CATEGORIES = ("single", "comp", "comp*")
 AMBIGUITY = ("unambiguous", "ambiguous")
@@ -150,11 +150,6 @@ def selection_title(selection: dict[str, Any]) -> str:
     else:
         title = f"{source} instructions, split {split}"
     return title + (f", first {selection['limit']}" if selection.get("limit") else "")
-
-
-def _table_exists(con: Any, name: str) -> bool:
-    row = con.execute("SELECT count(*) FROM information_schema.tables WHERE table_name = ?", [name]).fetchone()
-    return bool(row and row[0])
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -305,7 +300,7 @@ def length_bin(words: int) -> str:
 
 def _instruction_texts_sql(con: Any) -> str:
     parts = ["SELECT CAST(instruction_id AS VARCHAR) AS instruction_id, text FROM instructions"]
-    if _table_exists(con, "collected_instructions"):
+    if table_exists(con, "collected_instructions"):
         parts.append("SELECT CAST(instruction_id AS VARCHAR), text FROM collected_instructions")
     return "SELECT instruction_id, any_value(text) AS text FROM (" + " UNION ALL ".join(parts) + ") GROUP BY 1"
 
@@ -487,7 +482,7 @@ def data_summary(workspace: Workspace, con: Any) -> dict[str, Any]:
         "assignments": [],
         "simulated_workers": [],
     }
-    if _table_exists(con, "qc_runs"):
+    if table_exists(con, "qc_runs"):
         row = con.execute(
             "SELECT run_id, strftime(started_at, '%Y-%m-%d %H:%M:%S'), n_answers, n_assignments, n_approve, "
             "n_reject, n_review, n_workers_flagged FROM qc_runs ORDER BY run_id DESC LIMIT 1"
@@ -508,7 +503,7 @@ def data_summary(workspace: Workspace, con: Any) -> dict[str, Any]:
                     "SELECT rule, action, count(DISTINCT answer_id) FROM qc_flags GROUP BY ALL ORDER BY 3 DESC, 1"
                 ).fetchall()
             ]
-    if _table_exists(con, "human_split_scenes") and _table_exists(con, "collected_instructions"):
+    if table_exists(con, "human_split_scenes") and table_exists(con, "collected_instructions"):
         scenes = dict(con.execute("SELECT split, count(*) FROM human_split_scenes GROUP BY 1").fetchall())
         per = con.execute(
             "SELECT split, source, count(*) FROM collected_instructions WHERE split IS NOT NULL GROUP BY ALL"
@@ -524,7 +519,7 @@ def data_summary(workspace: Workspace, con: Any) -> dict[str, Any]:
                         "simulated": counts.get("simulated", 0),
                     }
                 )
-    if _table_exists(con, "assignments"):
+    if table_exists(con, "assignments"):
         out["assignments"] = [
             {"source": s, "channel": c, "assignments": int(n), "workers": int(w)}
             for s, c, n, w in con.execute(
@@ -532,7 +527,7 @@ def data_summary(workspace: Workspace, con: Any) -> dict[str, Any]:
                 "GROUP BY ALL ORDER BY 1, 2"
             ).fetchall()
         ]
-    if _table_exists(con, "hit_batches"):
+    if table_exists(con, "hit_batches"):
         for batch_id, folder in con.execute("SELECT batch_id, folder FROM hit_batches ORDER BY created_at").fetchall():
             path = Path(folder) if Path(folder).is_absolute() else workspace.root / folder
             workers_file = path / "simulated_workers.json"
@@ -639,7 +634,7 @@ def gallery(workspace: Workspace, evals: Sequence[EvalRef], chosen: EvalRef, siz
             ).fetchall()
         }
         attention = {}
-        if _table_exists(con, "prediction_attention"):
+        if table_exists(con, "prediction_attention"):
             attention = {
                 r[0]: [json.loads(v) for v in r[1:]]
                 for r in con.execute(

@@ -92,6 +92,14 @@ def _connect_waiting(path: Path, read_only: bool, wait_s: float) -> duckdb.DuckD
             delay = min(1.0, delay * 2)
 
 
+def table_exists(con: duckdb.DuckDBPyConnection, name: str) -> bool:
+    """Whether the workspace database has table or view ``name`` (temporary ones do not count)."""
+    row = con.execute(
+        "SELECT count(*) FROM information_schema.tables WHERE table_name = ? AND table_schema = 'main'", [name]
+    ).fetchone()
+    return bool(row and row[0])
+
+
 def init_workspace(root: Path) -> Workspace:
     """Create (or complete) a workspace at ``root``; an existing config and database are kept."""
     root = root.resolve()

@@ -38,8 +38,9 @@ import duckdb
 from paragon_data.ingest.mturk_values import sql_macros, sql_time
 from paragon_data.ingest.parse import STAGE, StagedFile, stage_file, stage_line_numbers
 from paragon_data.ingest.sources import store_source
+from paragon_data.workspace import table_exists
 
-__all__ = ["FileSummary", "ingest_files", "ingest_file", "table_exists"]
+__all__ = ["FileSummary", "ingest_files", "ingest_file"]
 
 _PAIR_FIELD = re.compile(r"^(task_id|instruction|seconds|pasted)_(\d+)$")
 _STATUS_RANK = "CASE {} WHEN 'Approved' THEN 2 WHEN 'Rejected' THEN 2 WHEN 'Submitted' THEN 1 ELSE 0 END"
@@ -75,14 +76,6 @@ class FileSummary:
 
     def as_dict(self) -> dict:
         return asdict(self)
-
-
-def table_exists(con: duckdb.DuckDBPyConnection, name: str) -> bool:
-    return bool(
-        con.execute(
-            "SELECT count(*) FROM information_schema.tables WHERE table_name = ? AND table_schema = 'main'", [name]
-        ).fetchone()[0]
-    )
 
 
 def _q(text: str) -> str:

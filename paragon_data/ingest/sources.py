@@ -18,7 +18,7 @@ from pathlib import Path
 import duckdb
 
 from paragon_data.ingest.parse import STAGE, stage_file
-from paragon_data.workspace import Workspace, WorkspaceError, atomic_write_bytes
+from paragon_data.workspace import Workspace, WorkspaceError, atomic_write_bytes, table_exists
 
 __all__ = ["SOURCES", "store_source", "source_rows"]
 
@@ -70,10 +70,7 @@ def _read_stored(path: Path, row_numbers: list[int]) -> dict[int, dict[str, str 
 
 def _legacy_rows(con: duckdb.DuckDBPyConnection, file_sha256: str, row_numbers: list[int]) -> dict[int, dict]:
     """Rows of a file ingested before schema 2, from its raw JSON copies."""
-    exists = con.execute(
-        "SELECT count(*) FROM information_schema.tables WHERE table_name = 'ingest_raw_rows'"
-    ).fetchone()[0]
-    if not exists or not row_numbers:
+    if not row_numbers or not table_exists(con, "ingest_raw_rows"):
         return {}
     rows = con.execute(
         "SELECT row_number, raw FROM ingest_raw_rows WHERE file_sha256 = ? AND list_contains(?, row_number)",
