@@ -131,7 +131,7 @@ def stage_line_numbers(con: duckdb.DuckDBPyConnection, staged: StagedFile, table
     Only built when a line must be reported (quarantine): CSV rows whose fields hold newlines
     need a pass over every column, which ingesting a clean file should not pay for.
     """
-    if "_line" in (c.lower() for c in _stage_columns(con)):
+    if staged.format != "results_csv":  # XML and JSON readers stage each row's line as _line
         line = "_line"
     elif not staged.quoted_newlines:
         line = f"rowid + {staged.header_lines + 1}"
@@ -149,10 +149,6 @@ def stage_line_numbers(con: duckdb.DuckDBPyConnection, staged: StagedFile, table
         f"CREATE OR REPLACE TEMP TABLE {table} AS "
         f"SELECT CAST(rowid + 1 AS INTEGER) AS _row_number, CAST({line} AS INTEGER) AS _line_number FROM {STAGE}"
     )
-
-
-def _stage_columns(con: duckdb.DuckDBPyConnection) -> list[str]:
-    return [row[0] for row in con.execute(f"DESCRIBE {STAGE}").fetchall()]
 
 
 # --- text position helpers --------------------------------------------------------------------
