@@ -1,7 +1,7 @@
 """Benchmark: the model's quality with the CPU recipe, and the no-soft-parsing ablation beside it.
 
     python benchmarks/quality.py --workspace WS [--minutes 45] [--steps 2000] [--recipe pretrain]
-                                 [--repeats 3] [--eval-limit 0] [--out quality.json]
+                                 [--repeats 3] [--eval-limit 0] [--prefix quality] [--out quality.json]
 
 ``WS`` is a generated workspace (issue 5 asks for at least 20K structured tasks:
 ``paragon-data generate -w WS --scenes 32000 --workers 2 --width 320 --height 240``). The script
@@ -9,12 +9,12 @@
 1. fills the feature cache (spaCy parses, text embeddings, image crops) for the training and
    test examples, timed on its own;
 2. trains two runs side by side, one CPU thread each, with ``paragon-data train``: the recipe as
-   shipped (``quality-main``) and the same recipe with ``model.soft_parsing=false``
-   (``quality-no-soft-parsing``), each stopped after ``--minutes`` of training
-   (``train.max_minutes``; the cosine schedule spans ``--steps``, which should end near that
-   time);
+   shipped (``PREFIX-main``) and the same recipe with ``model.soft_parsing=false``
+   (``PREFIX-no-soft-parsing``; ``--prefix`` defaults to ``quality``), each stopped after
+   ``--minutes`` of training (``train.max_minutes``; the cosine schedule spans ``--steps``,
+   which should end near that time);
 3. evaluates both on the structured test split (``--repeats`` forward passes with different
-   seeds);
+   seeds), side by side, one thread each;
 
 and prints one JSON object (also written to ``--out``): per run the training steps, examples,
 samples/s, feature-caching and training seconds, and success per category (single / comp /
@@ -27,10 +27,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -43,15 +45,16 @@ from paragon.evaluation import evaluate  # noqa: E402
 from paragon.training import load_recipe, prepare_examples  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
-RUNS = {"quality-main": [], "quality-no-soft-parsing": ["--set", "model.soft_parsing=false"]}
+RUNS = {"main": [], "no-soft-parsing": ["--set", "model.soft_parsing=false"]}  # run id: PREFIX-NAME
 CELLS = tuple(f"{c}/{a}" for c in ("single", "comp", "comp*") for a in ("unambiguous", "ambiguous"))
 
 
-def train_side_by_side(workspace: Path, recipe: str, minutes: float, steps: int) -> dict[str, dict]:
+def train_side_by_side(workspace: Path, recipe: str, minutes: float, steps: int, prefix: str) -> dict[str, dict]:
     """Both runs at once, one thread each; each run's command line output and wall time."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
     procs = {}
-    for name, extra in RUNS.items():
+    for suffix, extra in RUNS.items():
+        name = f"{prefix}-{suffix}"
         command = [
             sys.executable, "-m", "paragon_data", "train", "-w", str(workspace), "--recipe", recipe,
             "--run-name", name, "--max-steps", str(steps), "--set", "train.num_threads=1",
@@ -96,6 +99,20 @@ def run_facts(workspace: Path, name: str) -> dict:
     return {"steps": step, "status": status, "examples": n, "train_s": round(seconds or 0, 1), "samples_per_s": sps}
 
 
+def evaluate_run(workspace: Path, name: str, limit: int, repeats: int) -> dict:
+    """One run's success per cell on the structured test, on one thread (in its own process)."""
+    # On 2 busy cores torch's two threads were 3-5x slower than one (measured here).
+    torch.set_num_threads(1)
+    evaluation = evaluate(open_workspace(workspace), name, DataSelection(split="test", limit=limit), repeats=repeats)
+    by_cell = {m.group_name: m for m in evaluation.metrics if m.group_kind == "cell"}
+    success = {
+        cell: {"pct": round(100 * by_cell[cell].success, 1), "std": round(100 * by_cell[cell].success_std, 1),
+               "n": by_cell[cell].n_examples}
+        for cell in CELLS if cell in by_cell
+    }  # fmt: skip
+    return {"test_examples": evaluation.n_examples, "success": success, "eval_s": round(evaluation.seconds, 1)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workspace", type=Path, required=True)
@@ -105,28 +122,19 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--eval-limit", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--prefix", default="quality", help="run ids PREFIX-main and PREFIX-no-soft-parsing")
     args = parser.parse_args()
     workspace = args.workspace.resolve()
     result: dict = {"recipe": args.recipe, "minutes": args.minutes, "steps_planned": args.steps, "runs": {}}
     with open_workspace(workspace).connect(read_only=True) as con:
         result["tasks"] = dict(con.execute("SELECT split, count(*) FROM tasks GROUP BY 1").fetchall())
     result["feature_cache"] = fill_feature_cache(workspace, args.recipe)
-    trained = train_side_by_side(workspace, args.recipe, args.minutes, args.steps)
-    # One thread: on 2 busy cores torch's two threads were 3-5x slower than one (measured here).
-    torch.set_num_threads(1)
-    ws = open_workspace(workspace)
-    for name in RUNS:
-        facts = {**run_facts(workspace, name), **trained[name]}
-        evaluation = evaluate(ws, name, DataSelection(split="test", limit=args.eval_limit), repeats=args.repeats)
-        by_cell = {m.group_name: m for m in evaluation.metrics if m.group_kind == "cell"}
-        facts["test_examples"] = evaluation.n_examples
-        facts["success"] = {
-            cell: {"pct": round(100 * by_cell[cell].success, 1), "std": round(100 * by_cell[cell].success_std, 1),
-                   "n": by_cell[cell].n_examples}
-            for cell in CELLS if cell in by_cell
-        }  # fmt: skip
-        facts["eval_s"] = round(evaluation.seconds, 1)
-        result["runs"][name] = facts
+    trained = train_side_by_side(workspace, args.recipe, args.minutes, args.steps, args.prefix)
+    names = [f"{args.prefix}-{suffix}" for suffix in RUNS]
+    with ProcessPoolExecutor(len(names), mp_context=multiprocessing.get_context("spawn")) as pool:
+        evaluations = pool.map(evaluate_run, *zip(*[(workspace, n, args.eval_limit, args.repeats) for n in names]))
+        for name, evaluation in zip(names, evaluations):
+            result["runs"][name] = {**run_facts(workspace, name), **trained[name], **evaluation}
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

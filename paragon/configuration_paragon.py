@@ -41,6 +41,7 @@ class ParagonConfig:
 
     # Soft parsing.
     struct_dim: int = 64
+    position_encoding: bool = True
     mpnn_layers: int = 5
     mpnn_aggr: str = "max"
     num_slots: int = 4
@@ -60,18 +61,27 @@ class ParagonConfig:
     gnn_iters: int = 16
     particle_dim: int = 128
     particle_init_std: float = 0.2
+    anchored_decoder: bool = False
+    scene_observation: bool = False
     alpha_train: float = 0.5
     alpha_eval: float = 1.0
 
     # Loss.
     sigma: float = 0.12
     subject_weight: float = 1.0
+    reference_weight: float = 1.0
+    relation_weight: float = 1.0
 
-    # Ablation switches (paper, Table "Ablation Study") and the optional subject term.
+    # Ablation switches (paper, Table "Ablation Study") and the optional supervision terms, all
+    # read from the task's program: the subject's cross-entropy (paper), and the reference
+    # objects' grounding and their relations' names per matched slot (ours, docs/model.md,
+    # "Program supervision").
     soft_parsing: bool = True
     particles: bool = True
     resampling: bool = True
     subject_supervision: bool = False
+    reference_supervision: bool = False
+    relation_supervision: bool = False
 
     def __post_init__(self) -> None:
         _choice("text_encoder", self.text_encoder, TEXT_ENCODERS)
@@ -106,7 +116,8 @@ class ParagonConfig:
         for name in ("alpha_train", "alpha_eval"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
-        for name in ("particle_init_std", "recovery_weight", "subject_weight", "logit_scale_init"):
+        weights = ("recovery_weight", "subject_weight", "reference_weight", "relation_weight")
+        for name in ("particle_init_std", *weights, "logit_scale_init"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.sigma <= 0:

@@ -47,7 +47,8 @@ import torch
 
 from paragon.parsing import batch_parses
 from paragon_data.camera import TABLE_TOP_Z, Camera
-from paragon_data.relations import Frame, Layout
+from paragon_data.programs import Program
+from paragon_data.relations import RELATIONS, Frame, Layout
 from paragon_data.workspace import Workspace, table_exists
 
 HUMAN_VIEW = "human_instructions"  # ingest's approved instructions written by people, with their split
@@ -488,6 +489,7 @@ def collate(examples: Sequence[Example], device: torch.device | str | None = Non
         "obj_box": obj_box,
         "target_pos": torch.as_tensor(np.stack([ex.target_pos for ex in examples]), dtype=torch.float32),
         "subject_index": torch.tensor([ex.subject_index for ex in examples], dtype=torch.long),
+        **reference_targets([ex.program for ex in examples], objects),
     }
     if all(ex.obj_feat is not None for ex in examples):
         dv = examples[0].obj_feat.shape[-1]
@@ -506,6 +508,28 @@ def collate(examples: Sequence[Example], device: torch.device | str | None = Non
     if device is not None:
         batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
     return batch
+
+
+def reference_targets(programs: Sequence[str], n_objects: int) -> dict[str, torch.Tensor]:
+    """The program's references as the supervision terms take them (R = the most references in
+    the batch, at least 1; rows past an example's references are empty):
+
+    - ``ref_candidates`` (B, R, O) bool: the objects each reference's expression matches
+      (several when it is ambiguous);
+    - ``ref_relation`` (B, R) long: the index in ``RELATIONS`` of the reference's clause.
+    """
+    refs = [
+        [(RELATIONS.index(clause.relation), c) for clause in Program.from_json(p).clauses for c in clause.candidates]
+        for p in programs
+    ]
+    R = max(1, *map(len, refs))
+    candidates = torch.zeros(len(programs), R, n_objects, dtype=torch.bool)
+    relation = torch.zeros(len(programs), R, dtype=torch.long)
+    for b, example_refs in enumerate(refs):
+        for r, (rel, objects) in enumerate(example_refs):
+            candidates[b, r, list(objects)] = True
+            relation[b, r] = rel
+    return {"ref_candidates": candidates, "ref_relation": relation}
 
 
 def selection_json(selection: DataSelection) -> str:

@@ -3,6 +3,7 @@ r"""The training objective (paper, "End-to-end Training").
 .. math::
     \mathcal{J} = \underbrace{-\log \sum_k w^*_k \exp\big(-\|x^*_k - \bar x\|^2 / 2\sigma^2\big)}_{\text{nll}}
         + \lambda\,\mathcal{J}_s \;[+\; \mu\,\mathrm{CE}(b_\text{subj}, m_\text{subj})]
+        \;[+\; \nu\,\mathcal{J}_\text{ref} + \rho\,\mathcal{J}_\text{rel}]
 
 averaged over the batch, with sigma = 0.12 in normalised coordinates (0.06 of the workspace
 size). The Gaussian's normalising constant is left out: it does not depend on the parameters.
@@ -10,12 +11,14 @@ size). The Gaussian's normalising constant is left out: it does not depend on th
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from paragon.configuration_paragon import ParagonConfig
-from paragon.modeling_paragon import ParagonOutput
+from paragon.modeling_paragon import ParagonOutput, masked_logits
 
 
 def mixture_nll(particles: Tensor, log_weights: Tensor, target: Tensor, sigma: float) -> Tensor:
@@ -28,11 +31,74 @@ def mixture_nll(particles: Tensor, log_weights: Tensor, target: Tensor, sigma: f
     return -torch.logsumexp(log_weights - sq_dist / (2 * sigma**2), dim=-1)
 
 
+def match_references(log_belief: Tensor, ref_candidates: Tensor) -> Tensor:
+    """Assign each reference of the program to its own object slot, greedily by belief.
+
+    Slots are unordered, so supervision needs a matching (as in DETR's set loss); each round
+    takes the (reference, slot) pair with the highest belief among those still free. Distinct
+    slots keep two references from collapsing onto one slot, which the soft parser otherwise
+    does (docs/model.md, "Program supervision").
+
+    Shapes:
+        log_belief (B, R, N): log of slot n's belief mass on reference r's candidates,
+        ref_candidates (B, R, O) -> (B, R) long slot index, -1 where unmatched (no reference,
+        or more references than slots).
+    """
+    B, R, N = log_belief.shape
+    cost = (-log_belief.detach()).masked_fill(~ref_candidates.any(dim=-1)[..., None], math.inf)
+    assign = torch.full((B, R), -1, dtype=torch.long, device=log_belief.device)
+    rows = torch.arange(B, device=log_belief.device)
+    for _ in range(min(R, N)):
+        value, flat = cost.reshape(B, R * N).min(dim=-1)  # (B,)
+        ok = torch.isfinite(value)
+        r, n = flat // N, flat % N
+        assign[rows[ok], r[ok]] = n[ok]
+        cost[rows[ok], r[ok], :] = math.inf
+        cost[rows[ok], :, n[ok]] = math.inf
+    return assign
+
+
+def reference_log_belief(object_logits: Tensor, ref_candidates: Tensor) -> Tensor:
+    """(B, R, N): log of each slot's belief mass on each reference's candidate objects (an
+    ambiguous reference is right on any object its expression matches)."""
+    log_belief = torch.log_softmax(object_logits, dim=-1)  # (B, N, O)
+    hits = masked_logits(log_belief[:, None], ref_candidates[:, :, None])  # (B, R, N, O)
+    return torch.logsumexp(hits, dim=-1)
+
+
+def reference_nll(log_belief: Tensor, assign: Tensor) -> Tensor:
+    r"""Grounding supervision for the object phrases:
+    :math:`\mathcal{J}_\text{ref} = -\frac{1}{|r|}\sum_r \log \sum_{m \in C_r} b^{\pi(r)}_m`
+    over the matched references, with :math:`\pi` from :func:`match_references`.
+
+    Shapes:
+        log_belief (B, R, N), assign (B, R) -> () (0 when nothing is matched).
+    """
+    matched = assign >= 0  # (B, R)
+    picked = log_belief.gather(-1, assign.clamp(min=0)[..., None]).squeeze(-1)  # (B, R)
+    return -(picked * matched).sum() / matched.sum().clamp(min=1)
+
+
+def relation_ce(relation_logits: Tensor, ref_relation: Tensor, assign: Tensor) -> Tensor:
+    """Relation supervision: a matched slot's relation phrase names its reference's relation,
+    an unmatched slot's names none (the last class), cross-entropy over every slot.
+
+    Shapes:
+        relation_logits (B, N, C + 1), ref_relation (B, R) long, assign (B, R) -> ().
+    """
+    B, N, classes = relation_logits.shape
+    labels = torch.full((B, N), classes - 1, dtype=torch.long, device=relation_logits.device)
+    b, r = torch.nonzero(assign >= 0, as_tuple=True)
+    labels[b, assign[b, r]] = ref_relation[b, r]
+    return F.cross_entropy(relation_logits.reshape(B * N, classes), labels.reshape(-1))
+
+
 def paragon_loss(
     output: ParagonOutput, batch: dict[str, Tensor], config: ParagonConfig
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """The scalar loss to back-propagate and its detached parts (``nll``, ``recovery``, and
-    ``subject`` when ``config.subject_supervision``; ``loss`` is the total)."""
+    ``subject`` / ``reference`` / ``relation`` with ``config.subject_supervision`` /
+    ``reference_supervision`` / ``relation_supervision``; ``loss`` is the total)."""
     nll = mixture_nll(output.particles, output.log_weights, batch["target_pos"], config.sigma).mean()
     recovery = output.recovery_loss.mean()
     loss = nll + config.recovery_weight * recovery
@@ -41,5 +107,16 @@ def paragon_loss(
         subject = F.cross_entropy(output.subject_logits, batch["subject_index"])
         loss = loss + config.subject_weight * subject
         parts["subject"] = subject
+    if config.reference_supervision or config.relation_supervision:
+        log_belief = reference_log_belief(output.object_logits, batch["ref_candidates"])
+        assign = match_references(log_belief, batch["ref_candidates"])
+    if config.reference_supervision:
+        reference = reference_nll(log_belief, assign)
+        loss = loss + config.reference_weight * reference
+        parts["reference"] = reference
+    if config.relation_supervision:
+        relation = relation_ce(output.relation_logits, batch["ref_relation"], assign)
+        loss = loss + config.relation_weight * relation
+        parts["relation"] = relation
     parts["loss"] = loss
     return loss, {name: value.detach() for name, value in parts.items()}

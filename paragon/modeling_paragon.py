@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from paragon.configuration_paragon import ParagonConfig
 from paragon.encoders import CropCNN
 from paragon.parsing import NUM_EDGE_TYPES, POS_TAGS
+from paragon_data.relations import RELATIONS
 
 
 def masked_softmax(logits: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
@@ -50,6 +51,8 @@ class ParagonOutput:
     object_belief: Tensor  # (B, N, O)
     subject_belief: Tensor  # (B, O)
     subject_logits: Tensor  # (B, O) grounding logits, padded objects at the dtype's minimum
+    object_logits: Tensor  # (B, N, O) likewise, for each object phrase
+    relation_logits: Tensor | None  # (B, N, C + 1) relation classes of each relation phrase (+ none)
     recovery_loss: Tensor  # (B,)
 
 
@@ -58,18 +61,33 @@ class ParagonOutput:
 # --------------------------------------------------------------------------------------------
 
 
+def sinusoidal_positions(length: int, dim: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    r"""Transformer position encodings (Vaswani et al., 2017), :math:`P_{l,2i} = \sin(l / 10^{4 \cdot
+    2i/d})` and :math:`P_{l,2i+1} = \cos(\cdot)`: their dot product depends on the distance
+    between two positions, so attention can prefer nearby tokens. Shapes: -> (L, dim)."""
+    position = torch.arange(length, device=device, dtype=dtype)[:, None]  # (L, 1)
+    freq = torch.exp(torch.arange(0, dim, 2, device=device, dtype=dtype) * (-math.log(10000.0) / dim))  # (dim/2,)
+    table = torch.zeros(length, dim, device=device, dtype=dtype)
+    table[:, 0::2] = torch.sin(position * freq)
+    table[:, 1::2] = torch.cos(position * freq)[:, : dim // 2]
+    return table
+
+
 class DependencyMPNN(nn.Module):
     r"""Structural token features by message passing over the dependency tree.
 
     .. math::
-        h_i^0 = E_\text{pos}[\text{pos}_i], \qquad
+        h_i^0 = E_\text{pos}[\text{pos}_i] + P_i, \qquad
         m_{j \to i}^l = \mathrm{MLP}_m^l\big([h_j^l \,\|\, E_\text{edge}^l[\tau_{ji}]]\big), \\
         h_i^{l+1} = \mathrm{LayerNorm}\Big(h_i^l + \mathrm{MLP}_u^l\big([h_i^l \,\|\,
         \textstyle\max_{j \in \mathcal{N}(i)} m_{j \to i}^l]\big)\Big)
 
     with the aggregation (max by default) over incoming edges; a node without incoming edges
-    aggregates zeros. Node features are POS tags only, as in the paper: the parser learns from
-    structure, the words enter through the attention-weighted sums.
+    aggregates zeros. Node features are POS tags, as in the paper (the words enter through the
+    attention-weighted sums), plus :math:`P_i`, a fixed sinusoidal encoding of the token's
+    position (``position_encoding``; zero when off). Without it two nouns in the same grammatical
+    role get the same features, so slots cannot tell "the ball" from "the box" and every slot's
+    relation attention came out the same (measured: docs/model.md, "Token positions").
 
     Shapes:
         pos_ids (B, L), token_mask (B, L), edge_index (2, E) over flattened slots b * L + l,
@@ -81,6 +99,7 @@ class DependencyMPNN(nn.Module):
         dim = config.struct_dim
         self.aggr = {"max": "amax", "sum": "sum", "mean": "mean"}[config.mpnn_aggr]
         self.pos_emb = nn.Embedding(len(POS_TAGS), dim, padding_idx=0)
+        self.position_encoding = config.position_encoding
         self.edge_emb = nn.ModuleList(nn.Embedding(NUM_EDGE_TYPES, dim) for _ in range(config.mpnn_layers))
         self.message = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
         self.update = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
@@ -88,7 +107,10 @@ class DependencyMPNN(nn.Module):
 
     def forward(self, pos_ids: Tensor, token_mask: Tensor, edge_index: Tensor, edge_type: Tensor) -> Tensor:
         B, L = pos_ids.shape
-        h = self.pos_emb(pos_ids).reshape(B * L, -1)  # (B*L, S)
+        h = self.pos_emb(pos_ids)  # (B, L, S)
+        if self.position_encoding:
+            h = h + sinusoidal_positions(L, h.shape[-1], h.device, h.dtype)
+        h = h.reshape(B * L, -1)  # (B*L, S)
         src, dst = edge_index
         for edge_emb, message, update, norm in zip(self.edge_emb, self.message, self.update, self.norm):
             msg = message(torch.cat([h[src], edge_emb(edge_type)], dim=-1))  # (E, S)
@@ -337,6 +359,9 @@ def soft_resample(log_w: Tensor, alpha: float, generator: torch.Generator | None
     return ancestors, torch.log_softmax(new_log_w, dim=-1)
 
 
+SCENE_FEATURES = 9  # per (particle, object): placement 2, offset 2, object size 2, subject belief 1, subject size 2
+
+
 class ParticleGNN(nn.Module):
     r"""Particle mean-field GNN over the target node (0) and the N context nodes (paper,
     "Relational Reasoning in Mean-field GNN").
@@ -372,12 +397,20 @@ class ParticleGNN(nn.Module):
             && \text{observation-based reweighting} \\
         (h, \ell) &\leftarrow \mathrm{SoftResample}_\alpha(h, \ell) && \text{joint: same ancestors for every node}
 
-    and finally :math:`x_k = \tanh(W h'_{0,k})`, :math:`w^*_k = \exp \ell'_k`.
+    and finally :math:`x_k = \tanh(\operatorname{atanh}(a_k) + W h'_{0,k})`, :math:`w^*_k =
+    \exp \ell'_k`, where the anchor :math:`a_k` is 0 (the paper's decoder) or, with
+    ``anchored_decoder``, the gate-weighted mean of particle k's observed object positions: the
+    decoder then learns an offset from the references rather than an absolute place
+    (docs/model.md, "Anchored decoder").
 
     Shapes:
         relation_emb (B, N, Dw), object_belief (B, N, O), obj_pos (B, O, 2), obj_box (B, O, 4),
         obj_mask (B, O) -> particles (B, K, 2), log_weights (B, K). ``h0`` (B, V, K, D) replaces
         the random initial particles (tests use it); ``generator`` drives every random draw.
+        ``slot_weight`` (B, N) in [0, 1], when given, scales each context node's message to the
+        target and its reweighting score: how much slot n is a real reference (docs/model.md,
+        "Slot gating"); None weighs every slot 1, as in the paper. ``subject_belief`` (B, O) is
+        the moved object's grounding, read by the scene message (``scene_observation``).
     """
 
     def __init__(self, config: ParagonConfig):
@@ -385,6 +418,7 @@ class ParticleGNN(nn.Module):
         D = config.particle_dim
         self.K, self.iters, self.init_std = config.effective_particles, config.gnn_iters, config.particle_init_std
         self.resampling = config.resampling and self.K > 1
+        self.anchored = config.anchored_decoder
         self.pos = mlp(6, D, D)
         self.obs = mlp(D, D, D)
         self.target_obs = nn.Parameter(torch.empty(D))
@@ -399,10 +433,46 @@ class ParticleGNN(nn.Module):
         self.upd_out = nn.Linear(D, D)
         self.score_h, self.score_o, self.score_out = nn.Linear(D, D), nn.Linear(D, D, bias=False), nn.Linear(D, 1)
         self.decoder = nn.Linear(D, 2)
+        self.scene = mlp(SCENE_FEATURES, D, D) if config.scene_observation else None
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
         nn.init.normal_(self.target_obs, std=0.02)
+
+    def scene_message(self, x: Tensor, obj_pos: Tensor, obj_box: Tensor, obj_mask: Tensor, subject: Tensor) -> Tensor:
+        r"""What every object tells the target's particles about where they stand now: a deepset
+        :math:`\sum_m f_s([x_k,\; x_k - y_m,\; s_m,\; b^\text{subj}_m,\; s_\text{subj}])` over
+        the real objects, with :math:`x_k` particle k's current placement, :math:`s_m` object
+        m's box size and :math:`s_\text{subj}` the moved object's (belief-weighted). The
+        references alone do not tell a particle that it lands on an unreferenced object or off
+        the table (docs/model.md, "Where the placement fails").
+
+        Shapes:
+            x (B, K, 2), obj_pos (B, O, 2), obj_box (B, O, 4), obj_mask (B, O), subject (B, O)
+            -> (B, K, D).
+        """
+        B, K, n_obj = x.shape[0], x.shape[1], obj_pos.shape[1]
+        size = obj_box[..., 2:] - obj_box[..., :2]  # (B, O, 2)
+        subject_size = (subject[:, None] @ size).expand(B, n_obj, 2)  # (B, O, 2)
+        per_object = torch.cat([size, subject[..., None], subject_size], dim=-1)  # (B, O, 5)
+        features = torch.cat(
+            [
+                x[:, :, None].expand(B, K, n_obj, 2),
+                x[:, :, None] - obj_pos[:, None],
+                per_object[:, None].expand(B, K, n_obj, 5),
+            ],
+            dim=-1,
+        )  # (B, K, O, SCENE_FEATURES)
+        return (self.scene(features) * obj_mask[:, None, :, None]).sum(dim=2)  # (B, K, D)
+
+    def anchor(self, seen: Tensor, gate: Tensor) -> Tensor:
+        """Where each particle's offset starts from (B, K, 2): the gate-weighted mean of its
+        observed reference positions with ``anchored_decoder``, else the centre (the paper)."""
+        if not self.anchored:
+            return seen.new_zeros(seen.shape[0], seen.shape[2], 2)
+        w = gate[..., None, None]  # (B, N, 1, 1)
+        mean = (w * seen).sum(dim=1) / w.sum(dim=1).clamp(min=1e-6)  # (B, K, 2)
+        return mean.clamp(-0.999, 0.999)  # atanh stays finite
 
     def observations(
         self,
@@ -412,14 +482,17 @@ class ParticleGNN(nn.Module):
         obj_mask: Tensor,
         alpha: float,
         generator: torch.Generator | None,
-    ) -> tuple[Tensor, Tensor]:
-        """Per-particle observations (B, V, K, D) and the importance log-weights (B, K)."""
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Per-particle observations (B, V, K, D), each context node's importance log-weights of
+        its sampled objects (B, N, K), and the observed objects' positions (B, N, K, 2): the
+        sampled object's, or with K = 1 the belief-weighted mean."""
         B, N, n_obj = object_belief.shape
         K = self.K
         enc = self.pos(torch.cat([obj_pos, obj_box], dim=-1)) * obj_mask[..., None]  # (B, O, D)
         if K == 1:
             context = self.obs(object_belief @ enc)[:, :, None]  # (B, N, 1, D): the expectation
-            log_iw = object_belief.new_zeros(B, 1)
+            log_iw = object_belief.new_zeros(B, N, 1)
+            seen = (object_belief @ obj_pos)[:, :, None]  # (B, N, 1, 2)
         else:
             uniform = obj_mask[:, None, :] / obj_mask.sum(dim=-1).clamp(min=1)[:, None, None]  # (B, 1, O)
             q = alpha * object_belief + (1 - alpha) * uniform  # (B, N, O)
@@ -428,11 +501,12 @@ class ParticleGNN(nn.Module):
             tiny = torch.finfo(q.dtype).tiny
             log_ratio = (object_belief.clamp(min=tiny).log() - q.clamp(min=tiny).log()).reshape(B, N * n_obj)
             offsets = (torch.arange(N, device=picks.device) * n_obj).repeat_interleave(K)  # (N*K,)
-            log_iw = log_ratio.gather(1, picks + offsets).reshape(B, N, K).sum(dim=1)  # (B, K)
+            log_iw = log_ratio.gather(1, picks + offsets).reshape(B, N, K)  # (B, N, K)
             sampled = enc.gather(1, picks[..., None].expand(-1, -1, enc.shape[-1])).reshape(B, N, K, -1)
             context = self.obs(sampled) + self.obs(object_belief @ enc)[:, :, None]  # (B, N, K, D)
+            seen = obj_pos.gather(1, picks[..., None].expand(-1, -1, 2)).reshape(B, N, K, 2)
         target = self.target_obs.expand(B, 1, K, -1)  # (B, 1, K, D)
-        return torch.cat([target, context.expand(B, N, K, -1)], dim=1), torch.log_softmax(log_iw, dim=-1)
+        return torch.cat([target, context.expand(B, N, K, -1)], dim=1), log_iw, seen
 
     def forward(
         self,
@@ -444,10 +518,15 @@ class ParticleGNN(nn.Module):
         alpha: float,
         generator: torch.Generator | None = None,
         h0: Tensor | None = None,
+        slot_weight: Tensor | None = None,
+        subject_belief: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         B, N = relation_emb.shape[:2]
+        gate = relation_emb.new_ones(B, N) if slot_weight is None else slot_weight  # (B, N)
         V, K, D = N + 1, self.K, self.msg_h.in_features
-        obs, log_w = self.observations(object_belief, obj_pos, obj_box, obj_mask, alpha, generator)  # (B, V, K, D)
+        obs, log_iw, seen = self.observations(object_belief, obj_pos, obj_box, obj_mask, alpha, generator)
+        anchor = self.anchor(seen, gate)  # (B, K, 2)
+        log_w = torch.log_softmax((log_iw * gate[..., None]).sum(dim=1), dim=-1)  # (B, K)
         upd_obs, score_obs = self.upd_in(obs), self.score_o(obs)  # (B, V, K, D)
         e_fwd, e_rev = self.edge_fwd(relation_emb)[:, :, None], self.edge_rev(relation_emb)[:, :, None]  # (B, N, 1, D)
         if h0 is not None:
@@ -458,16 +537,22 @@ class ParticleGNN(nn.Module):
             h = self.init_std * torch.randn(B, V, K, D, generator=generator, device=obs.device, dtype=obs.dtype)
         for _ in range(self.iters):
             hm = self.msg_h(h)  # (B, V, K, D)
-            to_target = F.relu(hm[:, 1:] + e_fwd).sum(dim=1, keepdim=True)  # (B, 1, K, D) context -> target
+            to_target = (F.relu(hm[:, 1:] + e_fwd) * gate[:, :, None, None]).sum(dim=1, keepdim=True)  # (B, 1, K, D)
+            if self.scene is not None:
+                x = torch.tanh(torch.atanh(anchor) + self.decoder(h[:, 0]))  # (B, K, 2) placements now
+                subject = obj_mask.float() if subject_belief is None else subject_belief
+                to_target = to_target + self.scene_message(x, obj_pos, obj_box, obj_mask, subject)[:, None]
             to_context = F.relu(hm[:, :1] + e_rev)  # (B, N, K, D) target -> each context node
             agg = torch.cat([to_target, to_context], dim=1)  # (B, V, K, D)
             h = h + self.upd_out(F.relu(self.upd_h(self.upd_norm(h)) + self.upd_in(agg) + upd_obs))
             score = self.score_out(F.relu(self.score_h(h) + score_obs)).squeeze(-1)  # (B, V, K)
-            log_w = torch.log_softmax(log_w + score.sum(dim=1), dim=-1)  # (B, K)
+            score = score[:, :1] + (score[:, 1:] * gate[:, :, None]).sum(dim=1, keepdim=True)  # (B, 1, K)
+            log_w = torch.log_softmax(log_w + score[:, 0], dim=-1)  # (B, K)
             if self.resampling:
                 ancestors, log_w = soft_resample(log_w, alpha, generator)  # (B, K)
                 h, upd_obs, score_obs = (gather_particles(x, ancestors) for x in (h, upd_obs, score_obs))
-        particles = torch.tanh(self.decoder(h[:, 0]))  # (B, K, 2)
+                anchor = anchor.gather(1, ancestors[..., None].expand(-1, -1, 2))
+        particles = torch.tanh(torch.atanh(anchor) + self.decoder(h[:, 0]))  # (B, K, 2)
         return particles, log_w
 
 
@@ -503,6 +588,11 @@ class ParagonModel(nn.Module):
         self.parser = SoftParser(config) if config.soft_parsing else None
         self.grounding = Grounding(config)
         self.gnn = ParticleGNN(config)
+        self.relation_head = (
+            nn.Sequential(nn.LayerNorm(config.word_dim), nn.Linear(config.word_dim, len(RELATIONS) + 1))
+            if config.relation_supervision
+            else None
+        )  # relation classes + "none" per slot: the supervision term's logits and the slots' gates
 
     def object_features(self, batch: dict[str, Tensor]) -> Tensor:
         """(B, O, Dv): cached frozen features, or the crop CNN on the real objects' crops only."""
@@ -524,8 +614,18 @@ class ParagonModel(nn.Module):
             t = sentence_triplets(words, token_mask, self.config.num_slots)
         phrases = torch.cat([t.subject_emb[:, None], t.object_emb], dim=1)  # (B, 1 + N, Dw)
         logits, belief = self.grounding(phrases, self.object_features(batch), obj_mask)  # (B, 1 + N, O)
+        relation_logits = None if self.relation_head is None else self.relation_head(t.relation_emb)  # (B, N, C + 1)
+        slot_weight = None if relation_logits is None else 1 - torch.softmax(relation_logits, dim=-1)[..., -1]
         particles, log_weights = self.gnn(
-            t.relation_emb, belief[:, 1:], batch["obj_pos"], batch["obj_box"], obj_mask, alpha, generator
+            t.relation_emb,
+            belief[:, 1:],
+            batch["obj_pos"],
+            batch["obj_box"],
+            obj_mask,
+            alpha,
+            generator,
+            slot_weight=slot_weight,
+            subject_belief=belief[:, 0],
         )
         return ParagonOutput(
             particles=particles,
@@ -536,5 +636,7 @@ class ParagonModel(nn.Module):
             object_belief=belief[:, 1:],
             subject_belief=belief[:, 0],
             subject_logits=logits[:, 0],
+            object_logits=logits[:, 1:],
+            relation_logits=relation_logits,
             recovery_loss=t.recovery_loss,
         )

@@ -30,8 +30,9 @@ from typing import Any, Callable
 
 from paragon_data.workspace import Workspace, atomic_write_text, init_workspace
 
-#: The small model of the demo: ``[model]`` overrides of ParagonConfig (a step of 32 examples
-#: takes about 0.2 s on one core; the shipped pretrain recipe's model about 1.6 s).
+#: The small model of the demo: ``[model]`` overrides of ParagonConfig on top of the shipped
+#: pretrain recipe (a step of 32 examples takes about 0.2 s on one core; the recipe's own model
+#: about 0.5 s). The GNN's sizes are the recipe's; the encoders and the parser are smaller.
 DEMO_MODEL: dict[str, Any] = {
     "num_particles": 16,
     "gnn_iters": 4,

@@ -91,6 +91,10 @@ def collate(examples: list[dict]) -> dict[str, torch.Tensor]:
         obj_box=obj_box,
         target_pos=torch.stack([e["target_pos"] for e in examples]),
         subject_index=torch.tensor([e["subject_index"] for e in examples]),
+        ref_candidates=torch.nn.functional.one_hot(
+            torch.tensor([[(e["subject_index"] + 1) % e["obj_pos"].shape[0]] for e in examples]), n_obj
+        ).bool(),  # (B, 1, O): one reference each, an object other than the subject
+        ref_relation=torch.tensor([[b % 10] for b in range(B)]),  # (B, 1) a relation index each
     )
     return batch
 

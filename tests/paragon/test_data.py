@@ -12,6 +12,8 @@ from paragon.cache import Encoders, FeatureCache, attach_features, content_key
 from paragon.configuration_paragon import ParagonConfig
 from paragon.data import DataSelection, collate, denormalise, load_examples, load_selection, normalise
 from paragon.encoders import CLIPTextEncoder, tiny_random_clip
+from paragon_data.programs import Program
+from paragon_data.relations import RELATIONS
 from paragon_data.workspace import Workspace
 from tests.paragon.workspaces import copy_workspace, generated_source, tiny_clip_dir, tiny_model
 
@@ -105,6 +107,13 @@ def test_collate_pads_and_masks(ws: Workspace, config: ParagonConfig) -> None:
     assert batch["obj_crops"].shape == (b, n_obj, 3, 16, 16) and batch["obj_pos"].shape == (b, n_obj, 2)
     assert batch["obj_box"].shape == (b, n_obj, 4) and batch["target_pos"].shape == (b, 2)
     assert batch["subject_index"].tolist() == [ex.subject_index for ex in examples]
+    for i, ex in enumerate(examples):  # each reference row marks exactly its candidate objects
+        clauses = Program.from_json(ex.program).clauses
+        slots = [set(c) for clause in clauses for c in clause.candidates]
+        rows = [set(torch.nonzero(r).flatten().tolist()) for r in batch["ref_candidates"][i]]
+        assert rows[: len(slots)] == slots and not any(rows[len(slots) :])
+        names = [RELATIONS[k] for k in batch["ref_relation"][i, : len(slots)].tolist()]
+        assert names == [clause.relation for clause in clauses for _ in clause.candidates]
     assert batch["token_mask"].sum(1).tolist() == lengths and batch["obj_mask"].sum(1).tolist() == counts
     for i, (n, o) in enumerate(zip(lengths, counts)):
         assert torch.all(batch["word_emb"][i, n:] == 0) and torch.all(batch["pos_ids"][i, n:] == 0)

@@ -1,8 +1,16 @@
 import math
 
 import torch
+import torch.nn.functional as F
 
-from paragon.losses import mixture_nll, paragon_loss
+from paragon.losses import (
+    match_references,
+    mixture_nll,
+    paragon_loss,
+    reference_log_belief,
+    reference_nll,
+    relation_ce,
+)
 from paragon.modeling_paragon import ParagonModel
 from tests.paragon.factories import make_batch, small_config
 
@@ -38,3 +46,53 @@ def test_paragon_loss_parts_and_weights():
     expected = -torch.log_softmax(out.subject_logits, -1).gather(1, batch["subject_index"][:, None]).mean()
     assert torch.allclose(parts2["subject"], expected)
     assert torch.allclose(loss2, loss + 2.0 * expected)
+
+
+def test_references_are_matched_to_distinct_slots():
+    # Three slots; both references prefer slot 0, the second gets the next best free slot.
+    log_belief = torch.log(torch.tensor([[[0.9, 0.5, 0.1], [0.8, 0.1, 0.6], [0.5, 0.5, 0.5]]]))
+    candidates = torch.tensor([[[True, False], [False, True], [False, False]]])  # row 2: no reference
+    assert match_references(log_belief, candidates).tolist() == [[0, 2, -1]]
+    three_refs, two_slots = torch.ones(1, 3, 1, dtype=torch.bool), torch.log(torch.full((1, 3, 2), 0.5))
+    more_refs_than_slots = match_references(two_slots, three_refs)
+    assert sorted(more_refs_than_slots[0].tolist()) == [-1, 0, 1]  # two slots: one reference is left out
+
+
+def test_reference_nll_reads_the_matched_slots_and_counts_ambiguous_matches():
+    # Two slots over three objects (the third is padding).
+    logits = torch.tensor([[[0.0, 2.0, -3e38], [4.0, 0.0, -3e38]]])
+    log_b = torch.log_softmax(logits, -1)
+    refs = torch.zeros(1, 3, 3, dtype=torch.bool)
+    refs[0, 0, 0] = True  # reference 0: object 0
+    refs[0, 1, [0, 1]] = True  # reference 1: ambiguous, object 0 or 1
+    per_slot = reference_log_belief(logits, refs)
+    close = torch.testing.assert_close
+    close(per_slot[0, 0], log_b[0, :, 0])
+    close(per_slot[0, 1], torch.logsumexp(log_b[0, :, :2], -1))
+    assign = match_references(per_slot, refs)
+    assert assign.tolist() == [[1, 0, -1]]  # slot 1 is sure of object 0; the ambiguous one gets slot 0
+    close(reference_nll(per_slot, assign), -(per_slot[0, 0, 1] + per_slot[0, 1, 0]) / 2)
+    assert reference_nll(per_slot, torch.full((1, 3), -1)) == 0
+
+
+def test_relation_ce_labels_matched_slots_with_their_relation_and_others_none():
+    logits = torch.randn(1, 3, 11)
+    assign, relation = torch.tensor([[2, -1]]), torch.tensor([[4, 7]])
+    labels = torch.tensor([10, 10, 4])  # slot 2 names relation 4; slots 0 and 1 name none
+    torch.testing.assert_close(relation_ce(logits, relation, assign), F.cross_entropy(logits[0], labels))
+
+
+def test_program_supervision_adds_its_terms_and_reaches_the_parser():
+    config = small_config().replace(
+        reference_supervision=True, reference_weight=0.5, relation_supervision=True, relation_weight=2.0
+    )
+    batch = make_batch(config)
+    model = ParagonModel(config)
+    out = model(batch, alpha=0.5)
+    loss, parts = paragon_loss(out, batch, config)
+    assert {"reference", "relation"} <= set(parts)
+    base, _ = paragon_loss(out, batch, config.replace(reference_supervision=False, relation_supervision=False))
+    assert torch.allclose(loss, base + 0.5 * parts["reference"] + 2.0 * parts["relation"])
+    (loss - base).backward()  # the two supervision terms alone
+    assert model.parser.slots.slots_mu.grad.abs().sum() > 0
+    assert model.parser.relation_mha.q.weight.grad.abs().sum() > 0  # relation phrases learn to pair

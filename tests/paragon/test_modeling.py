@@ -14,6 +14,7 @@ from paragon.modeling_paragon import (
     masked_softmax,
     soft_resample,
 )
+from paragon.parsing import Parse, batch_parses
 from tests.paragon.factories import collate, make_batch, make_example, small_config
 
 
@@ -72,6 +73,26 @@ def test_distributions_are_normalised_and_particles_in_the_square(config, batch)
     assert out.particles.abs().max() < 1
 
 
+def test_token_positions_tell_apart_nouns_in_the_same_role():
+    # "left of ball and behind box": both nouns are a preposition's object with the same tags.
+    parse = Parse(
+        text="left of ball behind box",
+        tokens=("left", "of", "ball", "behind", "box"),
+        offsets=(0, 5, 8, 13, 20),
+        pos_ids=(1, 2, 3, 2, 3),
+        heads=(0, 0, 1, 0, 3),
+        dep_ids=(0, 1, 2, 1, 2),
+    )
+    graph = batch_parses([parse])
+    inputs = (graph["pos_ids"], graph["token_mask"], graph["edge_index"], graph["edge_type"])
+    torch.manual_seed(0)
+    with_positions = DependencyMPNN(small_config())(*inputs)[0]  # (L, S)
+    torch.manual_seed(0)
+    without = DependencyMPNN(small_config(position_encoding=False))(*inputs)[0]
+    close(without[2], without[4])  # "ball" and "box" look alike to the parser without positions
+    assert (with_positions[2] - with_positions[4]).abs().max() > 1e-2
+
+
 # ---- masks: padding never leaks ---------------------------------------------------------------
 
 
@@ -90,8 +111,9 @@ def test_padding_does_not_change_the_parser(object_attention):
     assert (b.object_attn[0, :, n:] == 0).all()
 
 
-def test_padding_does_not_change_grounding_or_particles():
-    config = small_config(particles=False)  # K = 1: the deterministic mean-field path
+@pytest.mark.parametrize("scene", [False, True])
+def test_padding_does_not_change_grounding_or_particles(scene):
+    config = small_config(particles=False, scene_observation=scene, anchored_decoder=scene)  # K = 1: deterministic
     one, two = padded_pair(config)
     n_obj = one["obj_mask"].shape[1]
     grounding, gnn = Grounding(config), ParticleGNN(config)
@@ -170,6 +192,60 @@ def test_determinism_under_a_seed(config, batch):
 
 
 # ---- soft resampling and gradients ---------------------------------------------------------
+
+
+def test_a_gated_slot_never_reaches_the_target(config, batch):
+    gnn = ParticleGNN(config).eval()
+    B, N = batch["obj_mask"].shape[0], config.num_slots
+    h0 = 0.2 * torch.randn(B, N + 1, config.num_particles, config.particle_dim)
+    belief = torch.softmax(torch.randn(B, N, batch["obj_mask"].shape[1]), dim=-1)
+    gate = torch.tensor([1.0, 0.0, 1.0, 0.0])[:N].expand(B, N)
+    args = (batch["obj_pos"], batch["obj_box"], batch["obj_mask"])
+
+    def run(rel):
+        g = torch.Generator().manual_seed(0)
+        return gnn(rel, belief, *args, alpha=0.5, generator=g, h0=h0, slot_weight=gate)
+
+    rel = torch.randn(B, N, config.word_dim)
+    changed_gated, changed_open = rel.clone(), rel.clone()
+    changed_gated[:, 1] = torch.randn(B, config.word_dim)
+    changed_open[:, 0] = torch.randn(B, config.word_dim)
+    for a, b in zip(run(rel), run(changed_gated)):
+        close(a, b)  # slot 1 is gated: its relation changes nothing
+    assert not torch.allclose(run(rel)[0], run(changed_open)[0])
+
+
+def test_the_anchored_decoder_offsets_particles_from_the_observed_references(config, batch):
+    gnn = ParticleGNN(config.replace(anchored_decoder=True)).eval()
+    torch.nn.init.zeros_(gnn.decoder.weight)  # no offset: every particle sits on its anchor
+    torch.nn.init.zeros_(gnn.decoder.bias)
+    B, N, n_obj = batch["obj_mask"].shape[0], config.num_slots, batch["obj_mask"].shape[1]
+    belief = torch.zeros(B, N, n_obj)
+    belief[:, :, 0], belief[:, 1, 0], belief[:, 1, 1] = 1.0, 0.0, 1.0  # slot 1 sees object 1, the others object 0
+    gate = torch.zeros(B, N)
+    gate[:, :2] = 1.0  # slots 0 and 1 are references
+    rel = torch.randn(B, N, config.word_dim)
+    pos = batch["obj_pos"].clamp(-0.9, 0.9)
+    particles, _ = gnn(rel, belief, pos, batch["obj_box"], batch["obj_mask"], alpha=1.0, slot_weight=gate)
+    expected = (pos[:, 0] + pos[:, 1]) / 2  # the mean of the two references, for every particle
+    close(particles, expected[:, None].expand_as(particles))
+
+
+def test_the_scene_observation_lets_particles_see_unreferenced_objects(config, batch):
+    B, N, n_obj = batch["obj_mask"].shape[0], config.num_slots, batch["obj_mask"].shape[1]
+    belief = torch.zeros(B, N, n_obj)
+    belief[..., 0] = 1.0  # every slot refers to object 0; object 1 is never referred to
+    rel = torch.randn(B, N, config.word_dim)
+    h0 = 0.2 * torch.randn(B, N + 1, config.num_particles, config.particle_dim)
+    moved = batch["obj_pos"].clone()
+    moved[:, 1] = -moved[:, 1]
+
+    def particles(gnn, pos):
+        return gnn(rel, belief, pos, batch["obj_box"], batch["obj_mask"], 1.0, torch.Generator().manual_seed(0), h0)[0]
+
+    blind, seeing = ParticleGNN(config).eval(), ParticleGNN(config.replace(scene_observation=True)).eval()
+    close(particles(blind, batch["obj_pos"]), particles(blind, moved))
+    assert not torch.allclose(particles(seeing, batch["obj_pos"]), particles(seeing, moved))
 
 
 def test_soft_resampling_weights_and_gradients():
@@ -290,7 +366,7 @@ def test_a_few_steps_fit_a_batch(config):
     model = ParagonModel(config)
     optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
-    for _ in range(40):
+    for _ in range(60):
         loss, parts = paragon_loss(model(batch), batch, config)
         optimiser.zero_grad()
         loss.backward()

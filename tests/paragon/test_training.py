@@ -34,7 +34,8 @@ def test_shipped_recipes_load_by_name_and_path() -> None:
     assert {"pretrain.toml", "pretrain_gpu.toml"} <= set(names)
     cpu = load_recipe("pretrain")
     config = cpu.model_config()
-    assert (config.num_particles, config.gnn_iters, config.particle_dim) == (32, 8, 128)
+    assert (config.num_particles, config.gnn_iters, config.particle_dim) == (16, 4, 64)
+    assert config.subject_supervision and config.reference_supervision and config.relation_supervision
     assert cpu.train.device == "cpu" and cpu.data.split == "train" and cpu.data.source == "template"
     gpu = load_recipe("pretrain_gpu.toml")
     assert (gpu.model_config().num_particles, gpu.model_config().gnn_iters, gpu.train.device) == (100, 16, "cuda")
