@@ -1,0 +1,146 @@
+"""Benchmark: the particle GNN alone, given perfect beliefs and relation names (an upper bound).
+
+    python benchmarks/gnn_oracle.py --workspace WS [--minutes 4] [--set num_particles=32 ...]
+
+Trains ``ParticleGNN`` on a generated workspace's structured training tasks with the language and
+vision parts replaced by the truth: each reference of the program gets its own context node with
+a one-hot belief on its candidates and a learnt embedding of its relation's name; unused nodes
+are gated off. It then scores the held-out structured test (600 tasks) with the one success
+definition, and counts why particles fail: a relation, or the placement rules (off the table, on
+a reference, on another object). The full model cannot do better than this, so it separates
+"the parser and grounding are wrong" from "the GNN cannot place" in minutes (docs/model.md,
+"Where the placement fails"). ``--set`` overrides ``ParagonConfig`` fields of the GNN (values as
+JSON). Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from paragon.configuration_paragon import ParagonConfig  # noqa: E402
+from paragon.data import DataSelection, Example, denormalise, load_selection, reference_targets  # noqa: E402
+from paragon.losses import mixture_nll  # noqa: E402
+from paragon.modeling_paragon import ParticleGNN  # noqa: E402
+from paragon_data.programs import Program, clause_margins, success  # noqa: E402
+from paragon_data.relations import RELATIONS  # noqa: E402
+from paragon_data.workspace import open_workspace  # noqa: E402
+
+SLOTS = 4
+EMBED = 64  # the relation names' embedding width (stands in for word_dim)
+
+
+def oracle_batch(examples: list[Example]) -> dict[str, torch.Tensor]:
+    """The GNN's inputs from the truth: one node per reference (at most SLOTS), one-hot beliefs."""
+    n_obj = max(len(e.obj_pos) for e in examples)
+    refs = reference_targets([e.program for e in examples], n_obj)
+    B = len(examples)
+    belief = torch.zeros(B, SLOTS, n_obj)
+    relation = torch.full((B, SLOTS), len(RELATIONS), dtype=torch.long)  # the last id: no relation
+    gate, subject = torch.zeros(B, SLOTS), torch.zeros(B, n_obj)
+    mask = torch.zeros(B, n_obj, dtype=torch.bool)
+    pos, box = torch.zeros(B, n_obj, 2), torch.zeros(B, n_obj, 4)
+    for i, e in enumerate(examples):
+        o = len(e.obj_pos)
+        mask[i, :o], subject[i, e.subject_index] = True, 1.0
+        pos[i, :o], box[i, :o] = torch.as_tensor(e.obj_pos), torch.as_tensor(e.obj_box)
+        belief[i, :, :o] = 1.0 / o
+        for r in range(min(refs["ref_candidates"].shape[1], SLOTS)):
+            candidates = refs["ref_candidates"][i, r]
+            if candidates.any():
+                belief[i, r] = candidates.float() / candidates.sum()
+                relation[i, r], gate[i, r] = refs["ref_relation"][i, r], 1.0
+    target = torch.as_tensor(np.stack([e.target_pos for e in examples]))
+    return {"belief": belief, "relation": relation, "gate": gate, "subject": subject, "mask": mask,
+            "pos": pos, "box": box, "target": target}  # fmt: skip
+
+
+def run_gnn(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+    return gnn(
+        names(b["relation"]), b["belief"], b["pos"], b["box"], b["mask"], alpha,
+        slot_weight=b["gate"], subject_belief=b["subject"],
+    )  # fmt: skip
+
+
+def failure_shares(example: Example, points: np.ndarray) -> dict[str, float]:
+    """The share of particles that break a relation, leave the table, or land on an object."""
+    program, layout = Program.from_json(example.program), example.layout
+    radius = float(layout.radii[program.target])
+    xmin, xmax, ymin, ymax = layout.bounds
+    inside = np.minimum.reduce(
+        [points[:, 0] - xmin, xmax - points[:, 0], points[:, 1] - ymin, ymax - points[:, 1]]
+    ) - radius  # fmt: skip
+    refs = {i for clause in program.clauses for slot in clause.candidates for i in slot}
+    others = [i for i in range(len(layout.centres)) if i != program.target]
+    gap = np.linalg.norm(points[:, None] - layout.centres[others][None], axis=-1) - layout.radii[others] - radius
+    on_ref = gap[:, [k for k, i in enumerate(others) if i in refs]]
+    on_other = gap[:, [k for k, i in enumerate(others) if i not in refs]]
+    return {
+        "relation": float((clause_margins(program, points, layout).min(axis=0) <= 0).mean()),
+        "off_table": float((inside <= 0).mean()),
+        "on_reference": float((on_ref <= 0).any(axis=1).mean()) if on_ref.size else 0.0,
+        "on_other_object": float((on_other <= 0).any(axis=1).mean()) if on_other.size else 0.0,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workspace", type=Path, required=True)
+    parser.add_argument("--minutes", type=float, default=4.0)
+    parser.add_argument("--set", action="append", default=[], help="a ParagonConfig field, NAME=JSON")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    overrides = {"num_particles": 16, "gnn_iters": 4, "particle_dim": 64, "anchored_decoder": True}
+    overrides.update({k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)})
+    config = ParagonConfig(word_dim=EMBED, num_slots=SLOTS, **overrides)
+    ws = open_workspace(args.workspace)
+    train = load_selection(ws, DataSelection(split="train", limit=20000))
+    test = load_selection(ws, DataSelection(split="test", limit=600))
+    gnn, names = ParticleGNN(config), torch.nn.Embedding(len(RELATIONS) + 1, EMBED)
+    optimiser = torch.optim.Adam([*gnn.parameters(), *names.parameters()], lr=1e-3)
+    rng, steps, started = np.random.default_rng(args.seed), 0, time.perf_counter()
+    while time.perf_counter() - started < args.minutes * 60:
+        b = oracle_batch([train[i] for i in rng.choice(len(train), 32, replace=False)])
+        particles, log_w = run_gnn(gnn, names, b, config.alpha_train)
+        loss = mixture_nll(particles, log_w, b["target"], config.sigma).mean()
+        optimiser.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(gnn.parameters(), 1.0)
+        optimiser.step()
+        steps += 1
+    gnn.eval()
+    scores, failures = [], []
+    with torch.no_grad():
+        for start in range(0, len(test), 64):
+            chunk = test[start : start + 64]
+            particles, log_w = run_gnn(gnn, names, oracle_batch(chunk), config.alpha_eval)
+            for e, p, w in zip(chunk, particles.double().numpy(), log_w.double().exp().numpy()):
+                points = denormalise(p, e.bounds)
+                scores.append(success(Program.from_json(e.program), points, w, e.layout))
+                failures.append(failure_shares(e, points))
+    result = {
+        "config": overrides,
+        "minutes": args.minutes,
+        "steps": steps,
+        "train_examples": len(train),
+        "test_examples": len(test),
+        "success_pct": round(100 * float(np.mean(scores)), 1),
+        "particles_failing_pct": {k: round(100 * float(np.mean([f[k] for f in failures])), 1) for k in failures[0]},
+    }
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
