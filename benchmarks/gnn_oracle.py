@@ -33,7 +33,7 @@ from paragon.data import DataSelection, Example, denormalise, load_selection, re
 from paragon.losses import mixture_nll  # noqa: E402
 from paragon.modeling_paragon import ParticleGNN  # noqa: E402
 from paragon_data.programs import Program, clause_margins, success  # noqa: E402
-from paragon_data.relations import RELATIONS  # noqa: E402
+from paragon_data.relations import RELATIONS, clearance_margins, table_margin  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
 SLOTS = 4
@@ -73,23 +73,18 @@ def run_gnn(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, alpha: float) 
 
 
 def failure_shares(example: Example, points: np.ndarray) -> dict[str, float]:
-    """The share of particles that break a relation, leave the table, or land on an object."""
+    """The share of particles that break a relation, leave the table, or land on (not clear of)
+    a reference or another object, by the rules of ``paragon_data.relations``."""
     program, layout = Program.from_json(example.program), example.layout
     radius = float(layout.radii[program.target])
-    xmin, xmax, ymin, ymax = layout.bounds
-    inside = np.minimum.reduce(
-        [points[:, 0] - xmin, xmax - points[:, 0], points[:, 1] - ymin, ymax - points[:, 1]]
-    ) - radius  # fmt: skip
+    clearance, others = clearance_margins(points, layout, program.target, radius)
     refs = {i for clause in program.clauses for slot in clause.candidates for i in slot}
-    others = [i for i in range(len(layout.centres)) if i != program.target]
-    gap = np.linalg.norm(points[:, None] - layout.centres[others][None], axis=-1) - layout.radii[others] - radius
-    on_ref = gap[:, [k for k, i in enumerate(others) if i in refs]]
-    on_other = gap[:, [k for k, i in enumerate(others) if i not in refs]]
+    is_ref = np.isin(others, list(refs))
     return {
         "relation": float((clause_margins(program, points, layout).min(axis=0) <= 0).mean()),
-        "off_table": float((inside <= 0).mean()),
-        "on_reference": float((on_ref <= 0).any(axis=1).mean()) if on_ref.size else 0.0,
-        "on_other_object": float((on_other <= 0).any(axis=1).mean()) if on_other.size else 0.0,
+        "off_table": float((table_margin(points, layout.bounds, radius) <= 0).mean()),
+        "on_reference": float((clearance[:, is_ref] <= 0).any(axis=1).mean()),
+        "on_other_object": float((clearance[:, ~is_ref] <= 0).any(axis=1).mean()),
     }
 
 

@@ -465,6 +465,10 @@ class ParticleGNN(nn.Module):
         )  # (B, K, O, SCENE_FEATURES)
         return (self.scene(features) * obj_mask[:, None, :, None]).sum(dim=2)  # (B, K, D)
 
+    def decode(self, h_target: Tensor, anchor: Tensor) -> Tensor:
+        """Placements (B, K, 2) in the normalised square from the target's particles (B, K, D)."""
+        return torch.tanh(torch.atanh(anchor) + self.decoder(h_target))
+
     def anchor(self, seen: Tensor, gate: Tensor) -> Tensor:
         """Where each particle's offset starts from (B, K, 2): the gate-weighted mean of its
         observed reference positions with ``anchored_decoder``, else the centre (the paper)."""
@@ -526,6 +530,7 @@ class ParticleGNN(nn.Module):
         V, K, D = N + 1, self.K, self.msg_h.in_features
         obs, log_iw, seen = self.observations(object_belief, obj_pos, obj_box, obj_mask, alpha, generator)
         anchor = self.anchor(seen, gate)  # (B, K, 2)
+        subject = obj_mask.float() if subject_belief is None else subject_belief  # (B, O), for the scene message
         log_w = torch.log_softmax((log_iw * gate[..., None]).sum(dim=1), dim=-1)  # (B, K)
         upd_obs, score_obs = self.upd_in(obs), self.score_o(obs)  # (B, V, K, D)
         e_fwd, e_rev = self.edge_fwd(relation_emb)[:, :, None], self.edge_rev(relation_emb)[:, :, None]  # (B, N, 1, D)
@@ -539,8 +544,7 @@ class ParticleGNN(nn.Module):
             hm = self.msg_h(h)  # (B, V, K, D)
             to_target = (F.relu(hm[:, 1:] + e_fwd) * gate[:, :, None, None]).sum(dim=1, keepdim=True)  # (B, 1, K, D)
             if self.scene is not None:
-                x = torch.tanh(torch.atanh(anchor) + self.decoder(h[:, 0]))  # (B, K, 2) placements now
-                subject = obj_mask.float() if subject_belief is None else subject_belief
+                x = self.decode(h[:, 0], anchor)  # (B, K, 2) placements now
                 to_target = to_target + self.scene_message(x, obj_pos, obj_box, obj_mask, subject)[:, None]
             to_context = F.relu(hm[:, :1] + e_rev)  # (B, N, K, D) target -> each context node
             agg = torch.cat([to_target, to_context], dim=1)  # (B, V, K, D)
@@ -552,7 +556,7 @@ class ParticleGNN(nn.Module):
                 ancestors, log_w = soft_resample(log_w, alpha, generator)  # (B, K)
                 h, upd_obs, score_obs = (gather_particles(x, ancestors) for x in (h, upd_obs, score_obs))
                 anchor = anchor.gather(1, ancestors[..., None].expand(-1, -1, 2))
-        particles = torch.tanh(torch.atanh(anchor) + self.decoder(h[:, 0]))  # (B, K, 2)
+        particles = self.decode(h[:, 0], anchor)  # (B, K, 2)
         return particles, log_w
 
 

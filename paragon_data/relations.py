@@ -203,11 +203,11 @@ def relation_margin(
     return best
 
 
-def placement_margin(points: np.ndarray, layout: Layout, target: int, target_radius: float) -> np.ndarray:
-    """Margin ``(P,)`` of the rules every placement obeys: on the table and clear of other objects."""
+def table_margin(points: np.ndarray, bounds: tuple[float, float, float, float], target_radius: float) -> np.ndarray:
+    """Margin ``(P,)`` of lying on the table: the footprint's distance inside the workspace bounds."""
     points = np.asarray(points, float).reshape(-1, 2)
-    xmin, xmax, ymin, ymax = layout.bounds
-    inside = np.minimum.reduce(
+    xmin, xmax, ymin, ymax = bounds
+    return np.minimum.reduce(
         [
             points[:, 0] - (xmin + target_radius),
             (xmax - target_radius) - points[:, 0],
@@ -215,9 +215,22 @@ def placement_margin(points: np.ndarray, layout: Layout, target: int, target_rad
             (ymax - target_radius) - points[:, 1],
         ]
     )
+
+
+def clearance_margins(
+    points: np.ndarray, layout: Layout, target: int, target_radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Margins ``(P, O - 1)`` of staying clear of each other object, and those objects' indices."""
+    points = np.asarray(points, float).reshape(-1, 2)
     others = np.array([i for i in range(len(layout.centres)) if i != target], dtype=int)
+    distance = np.linalg.norm(points[:, None, :] - layout.centres[others][None], axis=-1)  # (P, O-1)
+    return distance - layout.radii[others][None] - target_radius - COLLISION_CLEARANCE, others
+
+
+def placement_margin(points: np.ndarray, layout: Layout, target: int, target_radius: float) -> np.ndarray:
+    """Margin ``(P,)`` of the rules every placement obeys: on the table and clear of other objects."""
+    inside = table_margin(points, layout.bounds, target_radius)
+    clearance, others = clearance_margins(points, layout, target, target_radius)
     if len(others) == 0:
         return inside
-    distance = np.linalg.norm(points[:, None, :] - layout.centres[others][None], axis=-1)  # (P, O-1)
-    clearance = distance - layout.radii[others][None] - target_radius - COLLISION_CLEARANCE
     return np.minimum(inside, clearance.min(axis=1))
