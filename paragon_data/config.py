@@ -46,6 +46,10 @@ class GenerateConfig:
     camera_jitter_m: float = 0.02
     camera_jitter_deg: float = 2.0
     shard_size: int = 500  # scenes per image folder
+    # Scenes simulated one after another in one PyBullet world; each block of them gets a fresh
+    # world, so a scene's data depends on the seed, its index and this, never on worker count or
+    # on which scenes an interrupted run had already stored.
+    scenes_per_world: int = 32
 
     def __post_init__(self) -> None:
         if not 1 <= self.min_objects <= self.max_objects:
@@ -74,8 +78,10 @@ class GenerateConfig:
             )
         if self.placement_margin < 0 or self.placement_candidates < 1 or self.max_program_tries < 1:
             raise ConfigError("generate.placement_margin >= 0, placement_candidates >= 1, max_program_tries >= 1")
-        if self.shard_size < 1 or self.settle_max_steps < 1 or self.settle_speed <= 0:
-            raise ConfigError("generate.shard_size >= 1, settle_max_steps >= 1, settle_speed > 0")
+        if self.shard_size < 1 or self.settle_max_steps < 1 or self.settle_speed <= 0 or self.scenes_per_world < 1:
+            raise ConfigError(
+                "generate.shard_size >= 1, settle_max_steps >= 1, settle_speed > 0, scenes_per_world >= 1"
+            )
 
 
 @dataclass(frozen=True)

@@ -368,25 +368,49 @@ _WORKER: dict = {}
 
 
 def _init_worker(config: GenerateConfig, run_id: str, root: str) -> None:
-    """Pool initializer: each worker process owns one simulator for its whole life."""
-    _WORKER.update(sim=Simulator(config.renderer), config=config, run_id=run_id, root=Path(root))
+    """Pool initializer: what every block of scenes in this worker needs."""
+    _WORKER.update(config=config, run_id=run_id, root=Path(root))
 
 
-def _work(index: int) -> SceneResult:
-    return generate_scene(_WORKER["sim"], _WORKER["config"], _WORKER["run_id"], index, _WORKER["root"])
+def world_blocks(indices: list[int], scenes_per_world: int) -> list[list[int]]:
+    """``indices`` grouped by the world that simulates them: block b holds scenes b*n .. (b+1)*n-1."""
+    blocks: dict[int, list[int]] = {}
+    for index in sorted(indices):
+        blocks.setdefault(index // scenes_per_world, []).append(index)
+    return list(blocks.values())
+
+
+def _work(wanted: list[int]) -> list[SceneResult]:
+    """The ``wanted`` scenes of one block, simulated in a fresh world from the block's first scene.
+
+    A PyBullet world keeps traces of the bodies it held (contact caches, body and broadphase
+    order), which move settled poses by about 1e-7 m. So every scene of a block runs, in order,
+    in one world built for the block: a scene's history is the same whichever worker runs it and
+    whichever scenes were already stored. Scenes replayed only for that history are not returned
+    (their images are rewritten identically). ``resetSimulation`` would give the same guarantee
+    per scene, but the EGL plugin leaks about 4 MB per reset.
+    """
+    config, run_id, root = _WORKER["config"], _WORKER["run_id"], _WORKER["root"]
+    first = wanted[0] - wanted[0] % config.scenes_per_world
+    keep = set(wanted)
+    with Simulator(config.renderer) as sim:
+        results = [generate_scene(sim, config, run_id, index, root) for index in range(first, wanted[-1] + 1)]
+    return [result for result in results if result.index in keep]
 
 
 def scene_results(
     config: GenerateConfig, run_id: str, root: Path, indices: list[int], workers: int
 ) -> Iterator[SceneResult]:
-    """Results of ``indices`` as they finish, from a pool of ``workers`` simulator processes."""
+    """Results of ``indices``, a block of scenes at a time as blocks finish, from ``workers`` processes."""
     if not indices:
         return
+    blocks = world_blocks(indices, config.scenes_per_world)
     context = mp.get_context("spawn")  # a fresh interpreter per worker: no inherited DuckDB or GL state
     with native_output_to(root / "logs" / f"generate-{run_id}.log"):  # workers print from C: to a log
-        pool = context.Pool(workers, initializer=_init_worker, initargs=(config, run_id, str(root)))
+        pool = context.Pool(min(workers, len(blocks)), initializer=_init_worker, initargs=(config, run_id, str(root)))
     with pool:
-        yield from pool.imap_unordered(_work, indices, chunksize=1)
+        for results in pool.imap_unordered(_work, blocks, chunksize=1):
+            yield from results
 
 
 def insert_rows(con, rows: dict[str, list[dict]]) -> None:

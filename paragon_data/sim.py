@@ -1,7 +1,7 @@
 """One PyBullet simulation: the table, bodies from the catalog, settling, and rendering.
 
-Each ``Simulator`` owns one PyBullet client in DIRECT mode, so several can live in one process
-and each worker of ``generate`` holds exactly one. Rendering uses PyBullet's EGL plugin when it
+Each ``Simulator`` owns one PyBullet client in DIRECT mode, so several can live in one process;
+``generate`` builds one per block of ``scenes_per_world`` scenes. Rendering uses PyBullet's EGL plugin when it
 loads and renders (it must be loaded before any body exists, or images come back blank), and
 falls back to the CPU TinyRenderer; ``renderer`` records which one made the images.
 """
@@ -91,7 +91,9 @@ class Simulator:
 
         The world is built once per simulator: later scenes remove the previous objects
         instead of calling ``resetSimulation``, because the EGL plugin leaks the graphics of a
-        reset world (about 7 MB a scene) and reloading the table and shapes costs 30 ms.
+        reset world (about 4 MB a scene) and reloading the table and shapes costs 30 ms. A reused
+        world is not a fresh one (settled poses move by about 1e-7 m), which is why ``generate``
+        runs the scenes of a block in order in their own simulator.
         """
         if self.table < 0:
             p.setGravity(0, 0, -9.81, physicsClientId=self.client)

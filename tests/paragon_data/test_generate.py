@@ -14,7 +14,7 @@ import pytest
 
 from paragon_data.camera import TABLE_TOP_Z, Camera
 from paragon_data.catalog import held_out_colours
-from paragon_data.generate import run_generation, run_id_for
+from paragon_data.generate import run_generation, run_id_for, world_blocks
 from paragon_data.programs import COMP_STAR_SIGNATURES, Program, clause_margins, program_margin
 from paragon_data.relations import Frame, Layout
 from paragon_data.render import decode_image
@@ -186,7 +186,7 @@ def table_rows(workspace) -> dict[str, list[tuple]]:
 
 
 def test_same_seed_same_data_whatever_the_worker_count(make_workspace) -> None:
-    config = configured(seed=11)
+    config = configured(seed=11, scenes_per_world=2)  # three worlds: the two workers share them
     one, two = make_workspace("one"), make_workspace("two")
     run_generation(one, config, scenes=6, workers=1)
     run_generation(two, config, scenes=6, workers=2)
@@ -198,8 +198,25 @@ def test_same_seed_same_data_whatever_the_worker_count(make_workspace) -> None:
         b = decode_image(two.resolve(path).read_bytes()).astype(int)
         assert np.abs(a - b).mean() < 0.5, path
     other = make_workspace("other")
-    run_generation(other, configured(seed=12), scenes=6, workers=1)
+    run_generation(other, configured(seed=12, scenes_per_world=2), scenes=6, workers=1)
     assert table_rows(other)["tasks"] != table_rows(one)["tasks"]
+
+
+def test_an_interrupted_run_resumes_to_the_data_of_an_uninterrupted_one(make_workspace) -> None:
+    # With seed 11, scene 4 settles about 1e-7 m differently in a fresh world than after scenes
+    # 0-3: resuming must replay the world's history, not start scene 4 in an empty world.
+    config = configured(seed=11, scenes_per_world=8)
+    whole, resumed = make_workspace("whole"), make_workspace("resumed")
+    run_generation(whole, config, scenes=6)
+    run_generation(resumed, config, scenes=4)  # stopped inside the world
+    summary = run_generation(resumed, config, scenes=6, workers=2)
+    assert summary.already_done == 4
+    assert table_rows(resumed) == table_rows(whole)
+
+
+def test_scenes_are_grouped_by_the_world_that_simulates_them() -> None:
+    assert world_blocks([9, 0, 3, 4, 5], 4) == [[0, 3], [4, 5], [9]]
+    assert world_blocks([], 4) == []
 
 
 def test_rerun_adds_nothing_and_growing_a_run_keeps_old_scenes(make_workspace) -> None:
