@@ -49,11 +49,12 @@ def oracle_batch(examples: list[Example]) -> dict[str, torch.Tensor]:
     relation = torch.full((B, SLOTS), len(RELATIONS), dtype=torch.long)  # the last id: no relation
     gate, subject = torch.zeros(B, SLOTS), torch.zeros(B, n_obj)
     mask = torch.zeros(B, n_obj, dtype=torch.bool)
-    pos, box = torch.zeros(B, n_obj, 2), torch.zeros(B, n_obj, 4)
+    pos, box, radius = torch.zeros(B, n_obj, 2), torch.zeros(B, n_obj, 4), torch.zeros(B, n_obj)
     for i, e in enumerate(examples):
         o = len(e.obj_pos)
         mask[i, :o], subject[i, e.subject_index] = True, 1.0
         pos[i, :o], box[i, :o] = torch.as_tensor(e.obj_pos), torch.as_tensor(e.obj_box)
+        radius[i, :o] = torch.as_tensor(e.task.radii)
         belief[i, :, :o] = 1.0 / o
         for r in range(min(refs["ref_candidates"].shape[1], SLOTS)):
             candidates = refs["ref_candidates"][i, r]
@@ -61,14 +62,15 @@ def oracle_batch(examples: list[Example]) -> dict[str, torch.Tensor]:
                 belief[i, r] = candidates.float() / candidates.sum()
                 relation[i, r], gate[i, r] = refs["ref_relation"][i, r], 1.0
     target = torch.as_tensor(np.stack([e.target_pos for e in examples]))
+    bounds = torch.tensor([e.bounds for e in examples], dtype=torch.float32)
     return {"belief": belief, "relation": relation, "gate": gate, "subject": subject, "mask": mask,
-            "pos": pos, "box": box, "target": target}  # fmt: skip
+            "pos": pos, "box": box, "radius": radius, "bounds": bounds, "target": target}  # fmt: skip
 
 
 def run_gnn(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
     return gnn(
         names(b["relation"]), b["belief"], b["pos"], b["box"], b["mask"], alpha,
-        slot_weight=b["gate"], subject_belief=b["subject"],
+        slot_weight=b["gate"], subject_belief=b["subject"], obj_radius=b["radius"], bounds=b["bounds"],
     )  # fmt: skip
 
 

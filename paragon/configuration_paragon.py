@@ -58,11 +58,14 @@ class ParagonConfig:
 
     # Particle mean-field GNN.
     num_particles: int = 100
+    eval_particles: int = 0  # K in eval mode; 0: num_particles (the network is per particle)
     gnn_iters: int = 16
     particle_dim: int = 128
     particle_init_std: float = 0.2
     anchored_decoder: bool = False
     scene_observation: bool = False
+    free_space: bool = False
+    free_space_temperature: float = 0.005  # m: the softness of the free-space factor's edges
     alpha_train: float = 0.5
     alpha_eval: float = 1.0
 
@@ -122,6 +125,10 @@ class ParagonConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.sigma <= 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
+        if not isinstance(self.eval_particles, int) or self.eval_particles < 0:
+            raise ValueError(f"eval_particles must be an integer >= 0, got {self.eval_particles!r}")
+        if self.free_space_temperature <= 0:
+            raise ValueError(f"free_space_temperature must be > 0, got {self.free_space_temperature}")
         if self.logit_scale_max < self.logit_scale_init:
             raise ValueError("logit_scale_max must be >= logit_scale_init")
 
@@ -129,6 +136,11 @@ class ParagonConfig:
     def effective_particles(self) -> int:
         """K: ``num_particles``, or 1 with the no-particle ablation."""
         return self.num_particles if self.particles else 1
+
+    @property
+    def effective_eval_particles(self) -> int:
+        """K in eval mode: ``eval_particles`` when set, else K; 1 with the no-particle ablation."""
+        return (self.eval_particles or self.num_particles) if self.particles else 1
 
     def alpha(self, training: bool) -> float:
         """The soft-resampling mixture weight: 0.5 in training, 1.0 at evaluation by default."""

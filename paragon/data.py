@@ -475,11 +475,13 @@ def collate(examples: Sequence[Example], device: torch.device | str | None = Non
     obj_mask = torch.zeros(b, objects, dtype=torch.bool)
     obj_pos = torch.zeros(b, objects, 2)
     obj_box = torch.zeros(b, objects, 4)
+    obj_radius = torch.zeros(b, objects)
     for i, ex in enumerate(examples):
         o = counts[i]
         obj_mask[i, :o] = True
         obj_pos[i, :o] = torch.as_tensor(ex.obj_pos, dtype=torch.float32)
         obj_box[i, :o] = torch.as_tensor(ex.obj_box, dtype=torch.float32)
+        obj_radius[i, :o] = torch.as_tensor(ex.task.radii, dtype=torch.float32)
 
     batch: dict[str, torch.Tensor] = {
         "word_emb": word_emb,
@@ -487,6 +489,8 @@ def collate(examples: Sequence[Example], device: torch.device | str | None = Non
         "obj_mask": obj_mask,
         "obj_pos": obj_pos,
         "obj_box": obj_box,
+        "obj_radius": obj_radius,
+        "bounds": torch.tensor([ex.bounds for ex in examples], dtype=torch.float32),
         "target_pos": torch.as_tensor(np.stack([ex.target_pos for ex in examples]), dtype=torch.float32),
         "subject_index": torch.tensor([ex.subject_index for ex in examples], dtype=torch.long),
         **reference_targets([ex.program for ex in examples], objects),

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 from paragon.configuration_paragon import ParagonConfig
 from paragon.encoders import CropCNN
 from paragon.parsing import NUM_EDGE_TYPES, POS_TAGS
-from paragon_data.relations import RELATIONS
+from paragon_data.relations import COLLISION_CLEARANCE, RELATIONS
 
 
 def masked_softmax(logits: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
@@ -410,14 +410,17 @@ class ParticleGNN(nn.Module):
         ``slot_weight`` (B, N) in [0, 1], when given, scales each context node's message to the
         target and its reweighting score: how much slot n is a real reference (docs/model.md,
         "Slot gating"); None weighs every slot 1, as in the paper. ``subject_belief`` (B, O) is
-        the moved object's grounding, read by the scene message (``scene_observation``).
+        the moved object's grounding, read by the scene message (``scene_observation``) and the
+        free-space factor (``free_space``), which also reads ``obj_radius`` (B, O) and ``bounds``
+        (B, 4) in table metres.
     """
 
     def __init__(self, config: ParagonConfig):
         super().__init__()
         D = config.particle_dim
-        self.K, self.iters, self.init_std = config.effective_particles, config.gnn_iters, config.particle_init_std
-        self.resampling = config.resampling and self.K > 1
+        self.iters, self.init_std = config.gnn_iters, config.particle_init_std
+        self.k_train, self.k_eval = config.effective_particles, config.effective_eval_particles
+        self.resampling = config.resampling
         self.anchored = config.anchored_decoder
         self.pos = mlp(6, D, D)
         self.obs = mlp(D, D, D)
@@ -434,10 +437,18 @@ class ParticleGNN(nn.Module):
         self.score_h, self.score_o, self.score_out = nn.Linear(D, D), nn.Linear(D, D, bias=False), nn.Linear(D, 1)
         self.decoder = nn.Linear(D, 2)
         self.scene = mlp(SCENE_FEATURES, D, D) if config.scene_observation else None
+        self.free_space_tau = config.free_space_temperature if config.free_space else None
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
         nn.init.normal_(self.target_obs, std=0.02)
+
+    @property
+    def K(self) -> int:
+        """Particles per node: ``num_particles`` in training, ``eval_particles`` in eval mode.
+        Every network acts on each particle alone, so a model trained with few particles can
+        infer with more (a finer approximation of the same posterior)."""
+        return self.k_train if self.training else self.k_eval
 
     def scene_message(self, x: Tensor, obj_pos: Tensor, obj_box: Tensor, obj_mask: Tensor, subject: Tensor) -> Tensor:
         r"""What every object tells the target's particles about where they stand now: a deepset
@@ -464,6 +475,38 @@ class ParticleGNN(nn.Module):
             dim=-1,
         )  # (B, K, O, SCENE_FEATURES)
         return (self.scene(features) * obj_mask[:, None, :, None]).sum(dim=2)  # (B, K, D)
+
+    def free_space(
+        self, x: Tensor, obj_pos: Tensor, obj_radius: Tensor, obj_mask: Tensor, subject: Tensor, bounds: Tensor
+    ) -> Tensor:
+        r"""Log-potential (B, K) of each placement lying in free space on the table: the target
+        node's observation factor, which the paper's CRF leaves out (docs/model.md, "Free-space
+        factor").
+
+        .. math::
+            \phi_k = \sum_m (1 - b^\text{subj}_m)\,\log\sigma\big((\lVert x_k - y_m\rVert
+                - r_m - r_\text{subj} - c)/\tau\big) + \log\sigma\big((\min_a (1 - |x_{k,a}|)
+                \tfrac{w_a}{2} - r_\text{subj})/\tau\big)
+
+        in table metres: :math:`r_m` object m's footprint radius, :math:`r_\text{subj}` the moved
+        object's (belief-weighted), :math:`c` the generator's clearance, :math:`w_a` the workspace
+        width along axis a, :math:`\tau` ``free_space_temperature``. It only reweighs: the
+        placements are detached, so the likelihood cannot move an unwanted particle into an
+        object to silence it.
+
+        Shapes:
+            x (B, K, 2), obj_pos (B, O, 2), obj_radius (B, O), obj_mask (B, O), subject (B, O),
+            bounds (B, 4) -> (B, K).
+        """
+        x = x.detach()
+        half = (bounds[:, 1::2] - bounds[:, 0::2]) / 2  # (B, 2) metres per normalised unit
+        gap = ((x[:, :, None] - obj_pos[:, None]) * half[:, None, None]).norm(dim=-1)  # (B, K, O)
+        r_subject = (subject * obj_radius).sum(dim=-1)[:, None]  # (B, 1)
+        clear = gap - obj_radius[:, None] - r_subject[..., None] - COLLISION_CLEARANCE  # (B, K, O)
+        others = (1 - subject) * obj_mask  # (B, O)
+        on_objects = (F.logsigmoid(clear / self.free_space_tau) * others[:, None]).sum(dim=-1)  # (B, K)
+        inside = ((1 - x.abs()) * half[:, None]).min(dim=-1).values - r_subject  # (B, K)
+        return on_objects + F.logsigmoid(inside / self.free_space_tau)
 
     def decode(self, h_target: Tensor, anchor: Tensor) -> Tensor:
         """Placements (B, K, 2) in the normalised square from the target's particles (B, K, D)."""
@@ -524,6 +567,8 @@ class ParticleGNN(nn.Module):
         h0: Tensor | None = None,
         slot_weight: Tensor | None = None,
         subject_belief: Tensor | None = None,
+        obj_radius: Tensor | None = None,
+        bounds: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         B, N = relation_emb.shape[:2]
         gate = relation_emb.new_ones(B, N) if slot_weight is None else slot_weight  # (B, N)
@@ -552,11 +597,16 @@ class ParticleGNN(nn.Module):
             score = self.score_out(F.relu(self.score_h(h) + score_obs)).squeeze(-1)  # (B, V, K)
             score = score[:, :1] + (score[:, 1:] * gate[:, :, None]).sum(dim=1, keepdim=True)  # (B, 1, K)
             log_w = torch.log_softmax(log_w + score[:, 0], dim=-1)  # (B, K)
-            if self.resampling:
+            if self.resampling and K > 1:
                 ancestors, log_w = soft_resample(log_w, alpha, generator)  # (B, K)
                 h, upd_obs, score_obs = (gather_particles(x, ancestors) for x in (h, upd_obs, score_obs))
                 anchor = anchor.gather(1, ancestors[..., None].expand(-1, -1, 2))
         particles = self.decode(h[:, 0], anchor)  # (B, K, 2)
+        if self.free_space_tau is not None:
+            if obj_radius is None or bounds is None:
+                raise ValueError("free_space needs obj_radius (B, O) and bounds (B, 4) in the batch")
+            phi = self.free_space(particles, obj_pos, obj_radius, obj_mask.float(), subject, bounds)  # (B, K)
+            log_w = torch.log_softmax(log_w + phi, dim=-1)
         return particles, log_w
 
 
@@ -630,6 +680,8 @@ class ParagonModel(nn.Module):
             generator,
             slot_weight=slot_weight,
             subject_belief=belief[:, 0],
+            obj_radius=batch.get("obj_radius"),
+            bounds=batch.get("bounds"),
         )
         return ParagonOutput(
             particles=particles,

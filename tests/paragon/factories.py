@@ -59,6 +59,7 @@ def make_example(config: ParagonConfig, seed: int, n_tokens: int = 7, n_objects:
         "obj_crops": torch.rand(n_objects, 3, S, S, generator=g),
         "obj_pos": torch.rand(n_objects, 2, generator=g) * 2 - 1,
         "obj_box": torch.cat([centres - 0.05, centres + 0.05], dim=-1),
+        "obj_radius": torch.rand(n_objects, generator=g) * 0.03 + 0.02,  # metres
         "target_pos": torch.rand(2, generator=g) * 2 - 1,
         "subject_index": int(rng.integers(0, n_objects)),
     }
@@ -74,13 +75,13 @@ def collate(examples: list[dict]) -> dict[str, torch.Tensor]:
     S = examples[0]["obj_crops"].shape[-1]
     word_emb = torch.zeros(B, L, Dw)
     obj_feat, obj_crops = torch.zeros(B, n_obj, Dv), torch.zeros(B, n_obj, 3, S, S)
-    obj_pos, obj_box = torch.zeros(B, n_obj, 2), torch.zeros(B, n_obj, 4)
+    obj_pos, obj_box, obj_radius = torch.zeros(B, n_obj, 2), torch.zeros(B, n_obj, 4), torch.zeros(B, n_obj)
     obj_mask = torch.zeros(B, n_obj, dtype=torch.bool)
     for b, e in enumerate(examples):
         n, m = e["word_emb"].shape[0], e["obj_pos"].shape[0]
         word_emb[b, :n] = e["word_emb"]
         obj_feat[b, :m], obj_crops[b, :m] = e["obj_feat"], e["obj_crops"]
-        obj_pos[b, :m], obj_box[b, :m] = e["obj_pos"], e["obj_box"]
+        obj_pos[b, :m], obj_box[b, :m], obj_radius[b, :m] = e["obj_pos"], e["obj_box"], e["obj_radius"]
         obj_mask[b, :m] = True
     batch.update(
         word_emb=word_emb,
@@ -89,6 +90,8 @@ def collate(examples: list[dict]) -> dict[str, torch.Tensor]:
         obj_mask=obj_mask,
         obj_pos=obj_pos,
         obj_box=obj_box,
+        obj_radius=obj_radius,
+        bounds=torch.tensor([[-0.35, 0.35, -0.25, 0.25]]).expand(B, 4),  # table metres
         target_pos=torch.stack([e["target_pos"] for e in examples]),
         subject_index=torch.tensor([e["subject_index"] for e in examples]),
         ref_candidates=torch.nn.functional.one_hot(

@@ -26,6 +26,8 @@ def test_defaults_are_the_papers_numbers():
         {"text_encoder": "bert"},
         {"struct_dim": 30, "attn_heads": 8},
         {"crop_cnn_channels": ()},
+        {"eval_particles": -1},
+        {"free_space_temperature": 0.0},
     ],
 )
 def test_invalid_values_are_rejected(changes):
@@ -40,4 +42,6 @@ def test_round_trip_and_derived_values():
     with pytest.raises(ValueError, match="unknown"):
         ParagonConfig.from_dict({"num_partcles": 3})
     assert c.effective_particles == 32 and c.replace(particles=False).effective_particles == 1
+    assert c.effective_eval_particles == 32 and c.replace(eval_particles=100).effective_eval_particles == 100
+    assert c.replace(eval_particles=100, particles=False).effective_eval_particles == 1
     assert (c.alpha(True), c.alpha(False)) == (0.5, 1.0)

@@ -248,6 +248,46 @@ def test_the_scene_observation_lets_particles_see_unreferenced_objects(config, b
     assert not torch.allclose(particles(seeing, batch["obj_pos"]), particles(seeing, moved))
 
 
+def test_the_free_space_factor_weighs_down_placements_on_objects_and_off_the_table(config):
+    gnn = ParticleGNN(config.replace(free_space=True))
+    obj_pos = torch.tensor([[[0.0, 0.0], [0.5, 0.5]]])  # (1, 2, 2): object 0 is the one moved
+    radius, mask, subject = torch.tensor([[0.03, 0.04]]), torch.ones(1, 2), torch.tensor([[1.0, 0.0]])
+    bounds = torch.tensor([[-0.3, 0.3, -0.2, 0.2]])
+    x = torch.tensor([[[0.0, 0.0], [0.5, 0.5], [-0.5, 0.5], [0.999, 0.0]]])  # own spot, on object 1, free, off
+    phi = gnn.free_space(x, obj_pos, radius, mask, subject, bounds)[0]
+    assert phi[0] > -0.01 and phi[2] > -0.01  # the moved object leaves its own spot free
+    assert phi[1] < -5 and phi[3] < -5
+
+
+def test_the_free_space_factor_only_reweighs(config, batch):
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    torch.manual_seed(0)
+    plain = ParagonModel(config).eval()
+    free = ParagonModel(config.replace(free_space=True)).eval()
+    free.load_state_dict(plain.state_dict())
+    a, b = plain(batch, generator=g()), free(batch, generator=g())
+    close(a.particles, b.particles)
+    assert not torch.allclose(a.log_weights, b.log_weights)
+    close(b.log_weights.exp().sum(dim=-1), torch.ones(b.log_weights.shape[0]))
+    particles = b.particles.detach().requires_grad_()
+    phi = free.gnn.free_space(
+        particles, batch["obj_pos"], batch["obj_radius"], batch["obj_mask"].float(), b.subject_belief.detach(), batch["bounds"]
+    )
+    assert not phi.requires_grad  # no gradient moves a particle to silence it
+    without = {k: v for k, v in batch.items() if k != "obj_radius"}
+    with pytest.raises(ValueError, match="obj_radius"):
+        free(without)
+
+
+def test_eval_particles_sets_k_in_eval_mode_only(config, batch):
+    model = ParagonModel(config.replace(eval_particles=24))
+    assert model(batch).particles.shape[1] == config.num_particles  # training mode
+    out = model.eval()(batch)
+    assert out.particles.shape[1] == 24 and out.log_weights.shape[1] == 24
+    close(out.log_weights.exp().sum(dim=-1), torch.ones(out.log_weights.shape[0]))
+    assert ParagonModel(config.replace(eval_particles=24, particles=False)).eval()(batch).particles.shape[1] == 1
+
+
 def test_soft_resampling_weights_and_gradients():
     log_w = torch.log_softmax(torch.randn(4, 16), dim=-1).requires_grad_()
     g = torch.Generator().manual_seed(0)
