@@ -1,6 +1,6 @@
 """Benchmark: the particle GNN alone, given perfect beliefs and relation names (an upper bound).
 
-    python benchmarks/gnn_oracle.py --workspace WS [--minutes 4] [--set num_particles=32 ...]
+    python benchmarks/gnn_oracle.py --workspace WS [--minutes 4] [--recipe pretrain] [--set num_particles=32 ...]
 
 Trains ``ParticleGNN`` on a generated workspace's structured training tasks with the language and
 vision parts replaced by the truth: each reference of the program gets its own context node with
@@ -9,8 +9,10 @@ are gated off. It then scores the held-out structured test (600 tasks) with the 
 definition, and counts why particles fail: a relation, or the placement rules (off the table, on
 a reference, on another object). The full model cannot do better than this, so it separates
 "the parser and grounding are wrong" from "the GNN cannot place" in minutes (docs/model.md,
-"Where the placement fails"). ``--set`` overrides ``ParagonConfig`` fields of the GNN (values as
-JSON). Prints one JSON object.
+"Where the placement fails"). The GNN's settings are the recipe's (``--recipe``, the CPU
+``pretrain`` by default: K 16, T 4, D 64, anchored decoder, free-space factor, 100 particles at
+evaluation); ``--set`` overrides ``ParagonConfig`` fields (values as JSON). Prints one JSON
+object.
 """
 
 from __future__ import annotations
@@ -32,12 +34,19 @@ from paragon.configuration_paragon import ParagonConfig  # noqa: E402
 from paragon.data import DataSelection, Example, denormalise, load_selection, reference_targets  # noqa: E402
 from paragon.losses import mixture_nll  # noqa: E402
 from paragon.modeling_paragon import ParticleGNN  # noqa: E402
+from paragon.training import load_recipe  # noqa: E402
 from paragon_data.programs import Program, clause_margins, success  # noqa: E402
 from paragon_data.relations import RELATIONS, clearance_margins, table_margin  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
 SLOTS = 4
 EMBED = 64  # the relation names' embedding width (stands in for word_dim)
+# The recipe's [model] fields that shape the GNN (the rest is language and vision).
+GNN_FIELDS = (
+    "num_particles", "eval_particles", "gnn_iters", "particle_dim", "particle_init_std", "anchored_decoder",
+    "scene_observation", "free_space", "free_space_temperature", "alpha_train", "alpha_eval", "sigma",
+    "particles", "resampling",
+)  # fmt: skip
 
 
 def oracle_batch(examples: list[Example]) -> dict[str, torch.Tensor]:
@@ -94,12 +103,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workspace", type=Path, required=True)
     parser.add_argument("--minutes", type=float, default=4.0)
+    parser.add_argument("--recipe", default="pretrain", help="the recipe whose GNN settings are the start")
     parser.add_argument("--set", action="append", default=[], help="a ParagonConfig field, NAME=JSON")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
-    overrides = {"num_particles": 16, "gnn_iters": 4, "particle_dim": 64, "anchored_decoder": True}
+    overrides = {k: v for k, v in load_recipe(args.recipe).model.items() if k in GNN_FIELDS}
     overrides.update({k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)})
     config = ParagonConfig(word_dim=EMBED, num_slots=SLOTS, **overrides)
     ws = open_workspace(args.workspace)

@@ -271,7 +271,12 @@ def test_the_free_space_factor_only_reweighs(config, batch):
     close(b.log_weights.exp().sum(dim=-1), torch.ones(b.log_weights.shape[0]))
     particles = b.particles.detach().requires_grad_()
     phi = free.gnn.free_space(
-        particles, batch["obj_pos"], batch["obj_radius"], batch["obj_mask"].float(), b.subject_belief.detach(), batch["bounds"]
+        particles,
+        batch["obj_pos"],
+        batch["obj_radius"],
+        batch["obj_mask"].float(),
+        b.subject_belief.detach(),
+        batch["bounds"],
     )
     assert not phi.requires_grad  # no gradient moves a particle to silence it
     without = {k: v for k, v in batch.items() if k != "obj_radius"}
