@@ -380,7 +380,10 @@ def training_runs_for(con: Any, evals: Sequence[EvalRef]) -> list[dict[str, Any]
                 "status": row[6],
                 "recipe": recipe.get("name"),
                 "model_flags": {flag: bool(config.get(flag, True)) for flag in ABLATION_FLAGS},
-                "model": {k: config.get(k) for k in ("num_particles", "gnn_iters", "particle_dim", "text_encoder")},
+                "model": {
+                    k: config.get(k)
+                    for k in ("num_particles", "eval_particles", "gnn_iters", "particle_dim", "text_encoder")
+                },
                 "encoder_id": row[9],
                 "best_val": best,
                 "created_at": row[10],
