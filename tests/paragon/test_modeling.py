@@ -259,6 +259,22 @@ def test_the_free_space_factor_weighs_down_placements_on_objects_and_off_the_tab
     assert phi[1] < -5 and phi[3] < -5
 
 
+def test_the_free_space_factor_ignores_padded_objects(config):
+    one, two = padded_pair(config)
+    n_obj = one["obj_mask"].shape[1]
+    two["obj_pos"][0, n_obj:], two["obj_radius"][0, n_obj:] = 0.0, 5.0  # a huge object where padding is
+    gnn = ParticleGNN(config.replace(free_space=True))
+    x = torch.rand(1, 8, 2) * 2 - 1
+    subject = torch.zeros(2, two["obj_mask"].shape[1])
+    subject[:, 0] = 1.0
+
+    def phi(b, n):
+        return gnn.free_space(x.expand(n, -1, -1), b["obj_pos"], b["obj_radius"], b["obj_mask"].float(),
+                              subject[:n, : b["obj_mask"].shape[1]], b["bounds"])  # fmt: skip
+
+    close(phi(one, 1), phi(two, 2)[:1])
+
+
 def test_the_free_space_factor_only_reweighs(config, batch):
     g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
     torch.manual_seed(0)
