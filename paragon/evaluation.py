@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -141,8 +141,10 @@ def predict_examples(
     batch_size: int = 64,
     device: str = "cpu",
     attention: bool = False,
+    on_batch: Callable[[int], None] | None = None,
 ) -> Predictions:
-    """One forward pass (eval mode, ``alpha_eval``) over examples with features attached."""
+    """One forward pass (eval mode, ``alpha_eval``) over examples with features attached;
+    ``on_batch(n)`` after each batch of n examples (progress bars)."""
     model, config = checkpoint.model, checkpoint.config
     model.eval()
     particles, weights = [], []
@@ -156,6 +158,8 @@ def predict_examples(
         metres = denormalise(out.particles.double(), bounds[:, None, :])  # (b, K, 2)
         particles.append(metres.cpu().numpy())
         weights.append(out.log_weights.double().exp().cpu().numpy())
+        if on_batch:
+            on_batch(len(chunk))
         if attention:
             for i, ex in enumerate(chunk):
                 n, o = len(ex.parse), len(ex.obj_pos)
@@ -201,9 +205,11 @@ def evaluate(
     batch_size: int = 64,
     device: str = "cpu",
     store: bool = True,
+    on_progress: Callable[[int, int], None] | None = None,
 ) -> EvaluationResult:
     """Evaluate one checkpoint on a selection (default: the structured test split); store the
-    run, its metrics and every prediction.
+    run, its metrics and every prediction. ``on_progress(done, total)`` counts predictions
+    (examples x repeats) as they are made.
 
     The evaluation id is a hash of (checkpoint, step, selection, repeats, seed): evaluating the
     same thing again replaces its rows instead of adding a second copy.
@@ -216,9 +222,18 @@ def evaluate(
     examples = prepared_examples(workspace, checkpoint, selection, device)
     start = time.perf_counter()
     seeds = [seed_for(seed, r) for r in range(repeats)]
+    total, done = len(examples) * repeats, 0
+
+    def advance(n: int) -> None:
+        nonlocal done
+        done += n
+        if on_progress:
+            on_progress(done, total)
+
     # Repeat 0 also keeps the soft parser's attention (table prediction_attention, for reports).
     runs = [
-        predict_examples(checkpoint, examples, s, batch_size, device, attention=r == 0) for r, s in enumerate(seeds)
+        predict_examples(checkpoint, examples, s, batch_size, device, attention=r == 0, on_batch=advance)
+        for r, s in enumerate(seeds)
     ]
     scores = np.stack([score(examples, p) for p in runs])  # (R, N)
     seconds = time.perf_counter() - start

@@ -9,6 +9,7 @@ from typing import Annotated, Iterator
 import typer
 from rich.console import Console
 from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from paragon_data.config import ConfigError
 from paragon_data.workspace import Workspace, WorkspaceError, open_workspace
@@ -22,6 +23,13 @@ WorkspaceOption = Annotated[
 ]
 
 EXIT_USAGE = 2
+
+
+def counting_progress(label: str, show: bool = True) -> Progress:
+    """A progress bar of counted work (scenes, predictions): ``label`` (may use
+    ``{task.description}``), bar, done/total, elapsed and remaining time."""
+    columns = (TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
+    return Progress(*columns, console=console, transient=False, disable=not show)
 
 
 @contextmanager

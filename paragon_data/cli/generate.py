@@ -6,9 +6,8 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from paragon_data.cli.common import WorkspaceOption, console, load_workspace, user_errors
+from paragon_data.cli.common import WorkspaceOption, console, counting_progress, load_workspace, user_errors
 from paragon_data.config import with_overrides
 
 
@@ -32,8 +31,7 @@ def generate(
         config = with_overrides(
             ws.config.generate, seed=seed, renderer=renderer, image_width=width, image_height=height
         )
-    columns = (TextColumn("generating"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=console, transient=False) as progress:
+    with counting_progress("generating") as progress:
         bar = progress.add_task("scenes", total=None)
         summary = run_generation(
             ws,

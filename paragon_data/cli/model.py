@@ -7,9 +7,10 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
-from paragon_data.cli.common import WorkspaceOption, console, load_workspace, user_errors
+from paragon_data.cli.common import WorkspaceOption, console, counting_progress, load_workspace, user_errors
 
 
 def _quiet_transformers() -> None:
@@ -88,6 +89,7 @@ def evaluate(
     batch_size: Annotated[int, typer.Option(min=1, help="Examples per forward pass.")] = 64,
     device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N.")] = "cpu",
     relations: Annotated[bool, typer.Option(help="Also print success per relation.")] = True,
+    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
     """Success rate per category (single / comp / comp* x ambiguity) and per relation, over repeats."""
     from paragon.data import DataSelection
@@ -95,9 +97,16 @@ def evaluate(
 
     ws = load_workspace(workspace)
     _quiet_transformers()
-    with user_errors():
+    with user_errors(), counting_progress("evaluating {task.description}", show=progress) as bar:
         selection = DataSelection(split=None if split == "all" else split, source=source, limit=limit)
-        results = [run_evaluation(ws, c, selection, repeats, seed, batch_size, device) for c in ckpt]
+        results = []
+        for c in ckpt:
+            task = bar.add_task(escape(c), total=None)
+
+            def on_progress(done: int, total: int, task: int = task) -> None:
+                bar.update(task, completed=done, total=total)
+
+            results.append(run_evaluation(ws, c, selection, repeats, seed, batch_size, device, on_progress=on_progress))
     console.print(
         _metrics_table(results, f"success (%) on {source}/{split}, mean ± std over {repeats} repeats", relations)
     )

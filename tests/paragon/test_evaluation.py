@@ -160,6 +160,10 @@ def test_cli_train_evaluate_predict(tmp_path: Path, ws: Workspace, clip: Path) -
     )
     assert result.exit_code == 0, result.output
     assert "single" in result.output and "±" in result.output and "relation" in result.output
+    n_test = len(load_examples(ws, split="test"))
+    assert f"evaluating {run_id}" in result.output and f"{2 * n_test}/{2 * n_test}" in result.output  # the bar
+    quiet = runner.invoke(app, ["evaluate", "-w", str(ws.root), "--ckpt", run_id, "--repeats", "2", "--no-progress"])
+    assert quiet.exit_code == 0 and "evaluating" not in quiet.output
 
     task = load_examples(ws, split="test")[0].task_id
     out = tmp_path / "cli.png"
