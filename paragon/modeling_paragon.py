@@ -603,8 +603,10 @@ class ParticleGNN(nn.Module):
                 anchor = anchor.gather(1, ancestors[..., None].expand(-1, -1, 2))
         particles = self.decode(h[:, 0], anchor)  # (B, K, 2)
         if self.free_space_tau is not None:
-            if obj_radius is None or bounds is None:
-                raise ValueError("free_space needs obj_radius (B, O) and bounds (B, 4) in the batch")
+            if obj_radius is None or bounds is None or subject_belief is None:
+                raise ValueError(
+                    "free_space needs subject_belief (B, O), and obj_radius (B, O) and bounds (B, 4) from the batch"
+                )
             phi = self.free_space(particles, obj_pos, obj_radius, obj_mask.float(), subject, bounds)  # (B, K)
             log_w = torch.log_softmax(log_w + phi, dim=-1)
         return particles, log_w
