@@ -2,6 +2,7 @@
 
     python benchmarks/quality.py --workspace WS [--minutes 45] [--steps 2000] [--recipe pretrain]
                                  [--repeats 3] [--eval-limit 0] [--prefix quality] [--out quality.json]
+                                 [--evaluate-only] [--set model.KEY=VALUE ...]
 
 ``WS`` is a generated workspace (issue 5 asks for at least 20K structured tasks:
 ``paragon-data generate -w WS --scenes 32000 --workers 2 --width 320 --height 240``). The script
@@ -14,7 +15,8 @@
    ``--minutes`` of training (``train.max_minutes``; the cosine schedule spans ``--steps``,
    which should end near that time);
 3. evaluates both on the structured test split (``--repeats`` forward passes with different
-   seeds), side by side, one thread each;
+   seeds), side by side, one thread each, with ``--set``'s inference settings (``evaluate --set``)
+   when given; ``--evaluate-only`` skips 1 and 2 and evaluates the runs an earlier call trained;
 
 and prints one JSON object (also written to ``--out``): per run the training steps, examples,
 samples/s, feature-caching and training seconds, and success per category (single / comp /
@@ -42,7 +44,7 @@ import torch  # noqa: E402
 from paragon.cache import Encoders  # noqa: E402
 from paragon.data import DataSelection  # noqa: E402
 from paragon.evaluation import evaluate  # noqa: E402
-from paragon.training import load_recipe, prepare_examples  # noqa: E402
+from paragon.training import inference_overrides, load_recipe, prepare_examples  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
 RUNS = {"main": [], "no-soft-parsing": ["--set", "model.soft_parsing=false"]}  # run id: PREFIX-NAME
@@ -99,11 +101,12 @@ def run_facts(workspace: Path, name: str) -> dict:
     return {"steps": step, "status": status, "examples": n, "train_s": round(seconds or 0, 1), "samples_per_s": sps}
 
 
-def evaluate_run(workspace: Path, name: str, limit: int, repeats: int) -> dict:
+def evaluate_run(workspace: Path, name: str, limit: int, repeats: int, inference: dict) -> dict:
     """One run's success per cell on the structured test, on one thread (in its own process)."""
     # On 2 busy cores torch's two threads were 3-5x slower than one (measured here).
     torch.set_num_threads(1)
-    evaluation = evaluate(open_workspace(workspace), name, DataSelection(split="test", limit=limit), repeats=repeats)
+    selection = DataSelection(split="test", limit=limit)
+    evaluation = evaluate(open_workspace(workspace), name, selection, repeats=repeats, inference=inference)
     by_cell = {m.group_name: m for m in evaluation.metrics if m.group_kind == "cell"}
     success = {
         cell: {"pct": round(100 * by_cell[cell].success, 1), "std": round(100 * by_cell[cell].success_std, 1),
@@ -123,16 +126,23 @@ def main() -> None:
     parser.add_argument("--eval-limit", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--prefix", default="quality", help="run ids PREFIX-main and PREFIX-no-soft-parsing")
+    parser.add_argument("--evaluate-only", action="store_true", help="evaluate the PREFIX runs, do not train")
+    parser.add_argument("--set", action="append", default=[], help="an inference setting, model.KEY=VALUE")
     args = parser.parse_args()
     workspace = args.workspace.resolve()
+    inference = inference_overrides(args.set)
     result: dict = {"recipe": args.recipe, "minutes": args.minutes, "steps_planned": args.steps, "runs": {}}
+    result["inference"] = inference
     with open_workspace(workspace).connect(read_only=True) as con:
         result["tasks"] = dict(con.execute("SELECT split, count(*) FROM tasks GROUP BY 1").fetchall())
-    result["feature_cache"] = fill_feature_cache(workspace, args.recipe)
-    trained = train_side_by_side(workspace, args.recipe, args.minutes, args.steps, args.prefix)
     names = [f"{args.prefix}-{suffix}" for suffix in RUNS]
+    trained: dict[str, dict] = {name: {} for name in names}
+    if not args.evaluate_only:
+        result["feature_cache"] = fill_feature_cache(workspace, args.recipe)
+        trained = train_side_by_side(workspace, args.recipe, args.minutes, args.steps, args.prefix)
+    jobs = [(workspace, n, args.eval_limit, args.repeats, inference) for n in names]
     with ProcessPoolExecutor(len(names), mp_context=multiprocessing.get_context("spawn")) as pool:
-        evaluations = pool.map(evaluate_run, *zip(*[(workspace, n, args.eval_limit, args.repeats) for n in names]))
+        evaluations = pool.map(evaluate_run, *zip(*jobs))
         for name, evaluation in zip(names, evaluations):
             result["runs"][name] = {**run_facts(workspace, name), **trained[name], **evaluation}
     text = json.dumps(result, indent=2)

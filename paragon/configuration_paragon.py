@@ -66,6 +66,8 @@ class ParagonConfig:
     scene_observation: bool = False
     free_space: bool = False
     free_space_temperature: float = 0.005  # m: the softness of the free-space factor's edges
+    free_space_eval_temperature: float = 0.0  # m, in eval mode; 0: free_space_temperature
+    free_space_sampling: float = 0.0  # eval: std (normalised) of the kernel placements are drawn from; 0: off
     alpha_train: float = 0.5
     alpha_eval: float = 1.0
 
@@ -129,6 +131,12 @@ class ParagonConfig:
             raise ValueError(f"eval_particles must be an integer >= 0, got {self.eval_particles!r}")
         if self.free_space_temperature <= 0:
             raise ValueError(f"free_space_temperature must be > 0, got {self.free_space_temperature}")
+        if self.free_space_eval_temperature < 0:
+            raise ValueError(f"free_space_eval_temperature must be >= 0, got {self.free_space_eval_temperature}")
+        if self.free_space_sampling < 0:
+            raise ValueError(f"free_space_sampling must be >= 0, got {self.free_space_sampling}")
+        if self.free_space_sampling and not self.free_space:
+            raise ValueError("free_space_sampling weighs placements by the free-space factor: set free_space = true")
         if self.logit_scale_max < self.logit_scale_init:
             raise ValueError("logit_scale_max must be >= logit_scale_init")
 
@@ -162,6 +170,11 @@ class ParagonConfig:
         if unknown:
             raise ValueError(f"unknown ParagonConfig fields: {unknown}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+# Fields that change only how a trained model infers (eval mode), never its weights:
+# `paragon-data evaluate --set model.FIELD=VALUE` may override them on a checkpoint.
+INFERENCE_FIELDS = ("eval_particles", "alpha_eval", "free_space_eval_temperature", "free_space_sampling")
 
 
 def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:

@@ -22,10 +22,10 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -85,6 +85,7 @@ class EvaluationResult:
     metrics: list[Metric]
     success: np.ndarray  # (R, N)
     seconds: float
+    inference: dict[str, Any] = field(default_factory=dict)  # overridden inference settings
 
     def metric(self, kind: str, name: str) -> Metric:
         return next(m for m in self.metrics if m.group_kind == kind and m.group_name == name)
@@ -191,9 +192,18 @@ def prepared_examples(
     return examples
 
 
-def eval_id_for(checkpoint_rel: str, checkpoint_step: int, selection: DataSelection, repeats: int, seed: int) -> str:
-    blob = json.dumps([checkpoint_rel, checkpoint_step, selection.to_dict(), repeats, seed], sort_keys=True)
-    return "e" + hashlib.sha1(blob.encode()).hexdigest()[:10]
+def eval_id_for(
+    checkpoint_rel: str,
+    checkpoint_step: int,
+    selection: DataSelection,
+    repeats: int,
+    seed: int,
+    inference: Mapping[str, Any] | None = None,
+) -> str:
+    parts: list[Any] = [checkpoint_rel, checkpoint_step, selection.to_dict(), repeats, seed]
+    if inference:  # evaluations without overrides keep the ids they always had
+        parts.append(dict(inference))
+    return "e" + hashlib.sha1(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:10]
 
 
 def evaluate(
@@ -206,19 +216,22 @@ def evaluate(
     device: str = "cpu",
     store: bool = True,
     on_progress: Callable[[int, int], None] | None = None,
+    inference: Mapping[str, Any] | None = None,
 ) -> EvaluationResult:
     """Evaluate one checkpoint on a selection (default: the structured test split); store the
     run, its metrics and every prediction. ``on_progress(done, total)`` counts predictions
-    (examples x repeats) as they are made.
+    (examples x repeats) as they are made. ``inference`` overrides the checkpoint's inference
+    settings (``INFERENCE_FIELDS``, e.g. ``{"eval_particles": 200}``).
 
-    The evaluation id is a hash of (checkpoint, step, selection, repeats, seed): evaluating the
-    same thing again replaces its rows instead of adding a second copy.
+    The evaluation id is a hash of (checkpoint, step, selection, repeats, seed, inference):
+    evaluating the same thing again replaces its rows instead of adding a second copy.
     """
     if repeats < 1:
         raise ValueError(f"repeats={repeats}: expected >= 1")
     selection = selection or DataSelection(split="test")
     path = resolve_checkpoint(workspace, ckpt)
-    checkpoint = load_checkpoint(path, device)
+    inference = dict(inference or {})
+    checkpoint = load_checkpoint(path, device, inference)
     examples = prepared_examples(workspace, checkpoint, selection, device)
     start = time.perf_counter()
     seeds = [seed_for(seed, r) for r in range(repeats)]
@@ -239,8 +252,8 @@ def evaluate(
     seconds = time.perf_counter() - start
     metrics = summarise(examples, scores)
     rel = workspace_path(workspace, path)
-    eval_id = eval_id_for(rel, checkpoint.step, selection, repeats, seed)
-    result = EvaluationResult(eval_id, path, len(examples), repeats, seeds, metrics, scores, seconds)
+    eval_id = eval_id_for(rel, checkpoint.step, selection, repeats, seed, inference)
+    result = EvaluationResult(eval_id, path, len(examples), repeats, seeds, metrics, scores, seconds, inference)
     if store:
         store_evaluation(workspace, result, checkpoint, selection, examples, runs)
     return result
@@ -300,7 +313,7 @@ def store_evaluation(
             for table in ("evaluation_runs", "evaluation_metrics", "predictions", "prediction_attention"):
                 con.execute(f"DELETE FROM {table} WHERE eval_id = ?", [result.eval_id])
             con.execute(
-                "INSERT INTO evaluation_runs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "INSERT INTO evaluation_runs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 [
                     result.eval_id,
                     workspace_path(workspace, result.checkpoint),
@@ -315,6 +328,7 @@ def store_evaluation(
                     overall.success_std,
                     result.seconds,
                     datetime.now(timezone.utc).replace(tzinfo=None),
+                    json.dumps(result.inference, sort_keys=True),
                 ],
             )
             con.execute(

@@ -12,6 +12,7 @@ dim, D particle dim.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -401,7 +402,9 @@ class ParticleGNN(nn.Module):
     \exp \ell'_k`, where the anchor :math:`a_k` is 0 (the paper's decoder) or, with
     ``anchored_decoder``, the gate-weighted mean of particle k's observed object positions: the
     decoder then learns an offset from the references rather than an absolute place
-    (docs/model.md, "Anchored decoder").
+    (docs/model.md, "Anchored decoder"). With ``free_space`` the weights then get the free-space
+    factor, and with ``free_space_sampling`` evaluation draws its placements around the particles
+    (:meth:`sample_free_space`).
 
     Shapes:
         relation_emb (B, N, Dw), object_belief (B, N, O), obj_pos (B, O, 2), obj_box (B, O, 4),
@@ -437,7 +440,12 @@ class ParticleGNN(nn.Module):
         self.score_h, self.score_o, self.score_out = nn.Linear(D, D), nn.Linear(D, D, bias=False), nn.Linear(D, 1)
         self.decoder = nn.Linear(D, 2)
         self.scene = mlp(SCENE_FEATURES, D, D) if config.scene_observation else None
-        self.free_space_tau = config.free_space_temperature if config.free_space else None
+        self.free_space_taus = (
+            (config.free_space_temperature, config.free_space_eval_temperature or config.free_space_temperature)
+            if config.free_space
+            else None
+        )  # (training, eval mode)
+        self.sampling_std = config.free_space_sampling
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -490,9 +498,10 @@ class ParticleGNN(nn.Module):
 
         in table metres: :math:`r_m` object m's footprint radius, :math:`r_\text{subj}` the moved
         object's (belief-weighted), :math:`c` the generator's clearance, :math:`w_a` the workspace
-        width along axis a, :math:`\tau` ``free_space_temperature``. It only reweighs: the
-        placements are detached, so the likelihood cannot move an unwanted particle into an
-        object to silence it.
+        width along axis a, :math:`\tau` ``free_space_temperature`` (in eval mode
+        ``free_space_eval_temperature`` when set: sharper edges, closer to the hard rule). It
+        only reweighs: the placements are detached, so the likelihood cannot move an unwanted
+        particle into an object to silence it.
 
         Shapes:
             x (B, K, 2), obj_pos (B, O, 2), obj_radius (B, O), obj_mask (B, O), subject (B, O),
@@ -504,9 +513,35 @@ class ParticleGNN(nn.Module):
         r_subject = (subject * obj_radius).sum(dim=-1)[:, None]  # (B, 1)
         clear = gap - obj_radius[:, None] - r_subject[..., None] - COLLISION_CLEARANCE  # (B, K, O)
         others = (1 - subject) * obj_mask  # (B, O)
-        on_objects = (F.logsigmoid(clear / self.free_space_tau) * others[:, None]).sum(dim=-1)  # (B, K)
+        tau = self.free_space_taus[0] if self.training else self.free_space_taus[1]
+        on_objects = (F.logsigmoid(clear / tau) * others[:, None]).sum(dim=-1)  # (B, K)
         inside = ((1 - x.abs()) * half[:, None]).min(dim=-1).values - r_subject  # (B, K)
-        return on_objects + F.logsigmoid(inside / self.free_space_tau)
+        return on_objects + F.logsigmoid(inside / tau)
+
+    def sample_free_space(
+        self, particles: Tensor, log_w: Tensor, phi: Callable[[Tensor], Tensor], generator: torch.Generator | None
+    ) -> tuple[Tensor, Tensor]:
+        r"""At evaluation, K placements importance-sampled from the particles' kernel mixture
+        restricted to free space (docs/model.md, "Free-space sampling"):
+
+        .. math::
+            \tilde x_j \sim \textstyle\sum_k w_k\, \mathcal{N}(x_k, s^2 I), \qquad
+            \tilde w_j \propto \exp \phi(\tilde x_j)
+
+        with :math:`s` ``free_space_sampling`` and :math:`\phi` the free-space factor. The mixture
+        is the proposal, so the factor alone is each draw's importance weight. The decoded
+        particles only reweigh: a mode that sits on an object keeps its weight there, whereas
+        draws around it reach the free space beside it.
+
+        Shapes:
+            particles (B, K, 2), log_w (B, K), phi maps (B, K, 2) -> (B, K) -> ((B, K, 2), (B, K)).
+        """
+        B, K, _ = particles.shape
+        picks = torch.multinomial(log_w.exp(), K, replacement=True, generator=generator)  # (B, K)
+        centre = particles.gather(1, picks[..., None].expand(B, K, 2))  # (B, K, 2)
+        noise = torch.randn(B, K, 2, generator=generator, device=particles.device, dtype=particles.dtype)
+        x = (centre + self.sampling_std * noise).clamp(-0.999, 0.999)  # (B, K, 2) in the square
+        return x, torch.log_softmax(phi(x), dim=-1)
 
     def decode(self, h_target: Tensor, anchor: Tensor) -> Tensor:
         """Placements (B, K, 2) in the normalised square from the target's particles (B, K, D)."""
@@ -602,13 +637,18 @@ class ParticleGNN(nn.Module):
                 h, upd_obs, score_obs = (gather_particles(x, ancestors) for x in (h, upd_obs, score_obs))
                 anchor = anchor.gather(1, ancestors[..., None].expand(-1, -1, 2))
         particles = self.decode(h[:, 0], anchor)  # (B, K, 2)
-        if self.free_space_tau is not None:
+        if self.free_space_taus is not None:
             if obj_radius is None or bounds is None or subject_belief is None:
                 raise ValueError(
                     "free_space needs subject_belief (B, O), and obj_radius (B, O) and bounds (B, 4) from the batch"
                 )
-            phi = self.free_space(particles, obj_pos, obj_radius, obj_mask.float(), subject, bounds)  # (B, K)
-            log_w = torch.log_softmax(log_w + phi, dim=-1)
+
+            def phi(x: Tensor) -> Tensor:
+                return self.free_space(x, obj_pos, obj_radius, obj_mask.float(), subject, bounds)  # (B, K)
+
+            log_w = torch.log_softmax(log_w + phi(particles), dim=-1)
+            if self.sampling_std and not self.training:
+                particles, log_w = self.sample_free_space(particles, log_w, phi, generator)
         return particles, log_w
 
 

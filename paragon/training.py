@@ -44,13 +44,13 @@ import tomllib
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
 
 from paragon.cache import Encoders, attach_features
-from paragon.configuration_paragon import ParagonConfig
+from paragon.configuration_paragon import INFERENCE_FIELDS, ParagonConfig
 from paragon.data import DataSelection, Example, collate, load_selection
 from paragon_data import __version__
 from paragon_data.workspace import Workspace, WorkspaceError
@@ -284,6 +284,17 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return section, key, value
 
 
+def inference_overrides(overrides: Sequence[str]) -> dict[str, Any]:
+    """``model.key=value`` overrides of a checkpoint's inference settings (for ``evaluate``)."""
+    out = {}
+    for text in overrides:
+        section, key, value = parse_override(text)
+        if section != "model":
+            raise ValueError(f"override {text!r}: evaluation overrides model settings only (model.key=value)")
+        out[key] = value
+    return out
+
+
 def load_recipe(name_or_path: str | Path, overrides: Sequence[str] = ()) -> Recipe:
     """Read a recipe (path or shipped name), apply ``section.key=value`` overrides, validate."""
     source = recipe_path(name_or_path)
@@ -347,8 +358,9 @@ def resolve_checkpoint(workspace: Workspace, spec: str | Path) -> Path:
     raise ValueError(f"no checkpoint {str(spec)!r} (a .pt file, a run folder under checkpoints/, or a run id)")
 
 
-def load_checkpoint(path: str | Path, device: str = "cpu") -> Checkpoint:
-    """Rebuild the model of a checkpoint file, in eval mode on ``device``."""
+def load_checkpoint(path: str | Path, device: str = "cpu", inference: Mapping[str, Any] | None = None) -> Checkpoint:
+    """Rebuild the model of a checkpoint file, in eval mode on ``device``; ``inference``
+    overrides fields of its config that only change how it infers (``INFERENCE_FIELDS``)."""
     from paragon.modeling_paragon import ParagonModel
 
     path = Path(path)
@@ -356,6 +368,14 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> Checkpoint:
     if state.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a paragon checkpoint (format {state.get('format')!r})")
     config = ParagonConfig.from_dict(state["model_config"])
+    if inference:
+        learnt = sorted(set(inference) - set(INFERENCE_FIELDS))
+        if learnt:
+            raise ValueError(
+                f"{', '.join(learnt)}: not an inference setting; "
+                f"evaluation may change only {', '.join(INFERENCE_FIELDS)}"
+            )
+        config = config.replace(**inference)
     model = ParagonModel(config)
     try:
         model.load_state_dict(state["model_state"])

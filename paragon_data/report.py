@@ -101,6 +101,7 @@ class EvalRef:
     parent_run: str | None = None
     model_flags: dict[str, bool] = field(default_factory=dict)
     label: str = ""
+    inference: dict[str, Any] = field(default_factory=dict)  # evaluate --set overrides
 
     @property
     def selection_key(self) -> str:
@@ -163,7 +164,7 @@ def _mean_std(values: Sequence[float]) -> tuple[float, float]:
 
 _EVAL_COLUMNS = (
     "eval_id, run_id, checkpoint, step, CAST(data_selection AS VARCHAR), repeats, n_examples, success, "
-    "success_std, seconds, CAST(created_at AS VARCHAR)"
+    "success_std, seconds, CAST(created_at AS VARCHAR), coalesce(CAST(inference AS VARCHAR), '{}')"
 )
 
 
@@ -171,7 +172,9 @@ def _eval_rows(con: Any, where: str, params: list[Any]) -> list[EvalRef]:
     rows = con.execute(f"SELECT {_EVAL_COLUMNS} FROM evaluation_runs WHERE {where} ORDER BY created_at", params)
     out = []
     for r in rows.fetchall():
-        out.append(EvalRef(r[0], r[1] or "", r[2], int(r[3] or 0), json.loads(r[4]), *r[5:]))
+        out.append(
+            EvalRef(r[0], r[1] or "", r[2], int(r[3] or 0), json.loads(r[4]), *r[5:11], inference=json.loads(r[11]))
+        )
     return out
 
 

@@ -90,14 +90,24 @@ def evaluate(
     device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N.")] = "cpu",
     relations: Annotated[bool, typer.Option(help="Also print success per relation.")] = True,
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
+    set_: Annotated[
+        Optional[list[str]],
+        typer.Option(
+            "--set",
+            help="Override an inference setting of the checkpoints: model.key=value "
+            "(eval_particles, alpha_eval, free_space_sampling).",
+        ),
+    ] = None,
 ) -> None:
     """Success rate per category (single / comp / comp* x ambiguity) and per relation, over repeats."""
     from paragon.data import DataSelection
     from paragon.evaluation import evaluate as run_evaluation
+    from paragon.training import inference_overrides
 
     ws = load_workspace(workspace)
     _quiet_transformers()
     with user_errors(), counting_progress("evaluating {task.description}", show=progress) as bar:
+        inference = inference_overrides(set_ or [])
         selection = DataSelection(split=None if split == "all" else split, source=source, limit=limit)
         results = []
         for c in ckpt:
@@ -106,7 +116,11 @@ def evaluate(
             def on_progress(done: int, total: int, task: int = task) -> None:
                 bar.update(task, completed=done, total=total)
 
-            results.append(run_evaluation(ws, c, selection, repeats, seed, batch_size, device, on_progress=on_progress))
+            results.append(
+                run_evaluation(
+                    ws, c, selection, repeats, seed, batch_size, device, on_progress=on_progress, inference=inference
+                )
+            )
     console.print(
         _metrics_table(results, f"success (%) on {source}/{split}, mean ± std over {repeats} repeats", relations)
     )

@@ -53,7 +53,8 @@ CREATE TABLE IF NOT EXISTS evaluation_runs (
     success        DOUBLE NOT NULL,            -- overall mean success
     success_std    DOUBLE NOT NULL,            -- its spread over repeats
     seconds        DOUBLE NOT NULL,
-    created_at     TIMESTAMP NOT NULL
+    created_at     TIMESTAMP NOT NULL,
+    inference      JSON                        -- overridden inference settings (evaluate --set), {} if none
 );
 
 CREATE TABLE IF NOT EXISTS evaluation_metrics (
@@ -94,3 +95,6 @@ CREATE TABLE IF NOT EXISTS prediction_attention (
     object_belief  JSON NOT NULL,              -- (N, O) grounding belief of each slot's object
     PRIMARY KEY (eval_id, instruction_id)
 );
+
+-- Evaluations made before `evaluate --set` have no inference column (NULL: no overrides).
+ALTER TABLE evaluation_runs ADD COLUMN IF NOT EXISTS inference JSON;

@@ -28,6 +28,9 @@ def test_defaults_are_the_papers_numbers():
         {"crop_cnn_channels": ()},
         {"eval_particles": -1},
         {"free_space_temperature": 0.0},
+        {"free_space_sampling": -0.1},
+        {"free_space_eval_temperature": -0.001},
+        {"free_space_sampling": 0.05},
     ],
 )
 def test_invalid_values_are_rejected(changes):

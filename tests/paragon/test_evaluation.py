@@ -118,6 +118,21 @@ def test_evaluate_stores_metrics_with_spread_and_predictions(ws: Workspace, chec
         )
 
 
+def test_evaluate_overrides_inference_settings_under_their_own_id(ws: Workspace, checkpoint: Path) -> None:
+    plain = evaluate(ws, checkpoint, DataSelection(split="test"), repeats=1, store=False)
+    wider = evaluate(ws, checkpoint, DataSelection(split="test"), repeats=1, inference={"eval_particles": 12})
+    assert wider.eval_id != plain.eval_id
+    with ws.connect(read_only=True) as con:
+        k, inference = con.execute(
+            "SELECT min(len(p.particles)), CAST(any_value(r.inference) AS VARCHAR) FROM predictions p "
+            "JOIN evaluation_runs r USING (eval_id) WHERE eval_id = ?",
+            [wider.eval_id],
+        ).fetchone()
+    assert k == 12 and inference == '{"eval_particles": 12}'
+    with pytest.raises(ValueError, match="particle_dim: not an inference setting"):
+        evaluate(ws, checkpoint, DataSelection(split="test"), repeats=1, inference={"particle_dim": 8})
+
+
 def test_placements_for_scores_each_given_instruction(ws: Workspace, checkpoint: Path) -> None:
     examples = load_examples(ws, split="test")[:3]
     texts = ["put it to the left of the plate", "move it next to the mug", examples[2].text]
@@ -164,6 +179,8 @@ def test_cli_train_evaluate_predict(tmp_path: Path, ws: Workspace, clip: Path) -
     assert f"evaluating {run_id}" in result.output and f"{2 * n_test}/{2 * n_test}" in result.output  # the bar
     quiet = runner.invoke(app, ["evaluate", "-w", str(ws.root), "--ckpt", run_id, "--repeats", "2", "--no-progress"])
     assert quiet.exit_code == 0 and "evaluating" not in quiet.output
+    learnt = runner.invoke(app, ["evaluate", "-w", str(ws.root), "--ckpt", run_id, "--set", "model.gnn_iters=2"])
+    assert learnt.exit_code == 2 and "gnn_iters: not an inference setting" in learnt.output
 
     task = load_examples(ws, split="test")[0].task_id
     out = tmp_path / "cli.png"

@@ -15,6 +15,7 @@ from paragon.modeling_paragon import (
     soft_resample,
 )
 from paragon.parsing import Parse, batch_parses
+from paragon_data.relations import COLLISION_CLEARANCE
 from tests.paragon.factories import collate, make_batch, make_example, small_config
 
 
@@ -298,6 +299,53 @@ def test_the_free_space_factor_only_reweighs(config, batch):
     without = {k: v for k, v in batch.items() if k != "obj_radius"}
     with pytest.raises(ValueError, match="obj_radius"):
         free(without)
+
+
+def test_the_free_space_factor_has_sharper_edges_in_eval_mode_when_asked(config):
+    gnn = ParticleGNN(config.replace(free_space=True, free_space_eval_temperature=0.0005))
+    obj_pos = torch.tensor([[[0.0, 0.0], [0.0, 0.5]]])  # (1, 2, 2): object 0 is the one moved
+    radius, mask, subject = torch.tensor([[0.02, 0.02]]), torch.ones(1, 2), torch.tensor([[1.0, 0.0]])
+    bounds = torch.tensor([[-0.3, 0.3, -0.2, 0.2]])
+    edge = (0.04 + COLLISION_CLEARANCE) / 0.2  # normalised y where the moved object would touch object 1
+    x = torch.tensor([[[0.0, 0.5 - edge + 0.005], [0.0, 0.5 - edge - 0.05]]])  # 1 mm too close, well clear
+    soft = gnn.train().free_space(x, obj_pos, radius, mask, subject, bounds)[0]
+    sharp = gnn.eval().free_space(x, obj_pos, radius, mask, subject, bounds)[0]
+    assert sharp[0] < soft[0] < -0.5 and sharp[0] < -2
+    assert sharp[1] > -1e-3 and soft[1] > -0.2
+
+
+def test_free_space_sampling_moves_the_weight_off_objects_beside_the_particles(config):
+    gnn = ParticleGNN(config.replace(free_space=True, free_space_sampling=0.2))
+    obj_pos = torch.tensor([[[0.0, 0.0], [0.5, 0.5]]])  # (1, 2, 2): object 0 is the one moved
+    radius, mask, subject = torch.tensor([[0.01, 0.01]]), torch.ones(1, 2), torch.tensor([[1.0, 0.0]])
+    bounds = torch.tensor([[-0.3, 0.3, -0.2, 0.2]])
+
+    def phi(x):
+        return gnn.free_space(x, obj_pos, radius, mask, subject, bounds)
+
+    particles = torch.tensor([[[0.5, 0.5], [-0.5, -0.5]]]).repeat(1, 32, 1)  # (1, 64, 2): on object 1, free
+    log_w = torch.log(torch.tensor([[0.9, 0.1]]).repeat(1, 32) / 32)
+    assert phi(particles[:, :1])[0, 0] < -5
+    x, new_log_w = gnn.sample_free_space(particles, log_w, phi, torch.Generator().manual_seed(0))
+    assert x.shape == particles.shape and new_log_w.shape == log_w.shape
+    close(new_log_w.exp().sum(dim=-1), torch.ones(1))
+    w, on_object = new_log_w.exp()[0], phi(x)[0] < -3
+    assert on_object.any() and w[on_object].sum() < 0.01  # draws on the object weigh nothing
+    near_first = (x[0] - particles[0, 0]).norm(dim=-1) < 0.8
+    assert w[near_first].sum() > 0.5  # the weight stays with the heavy particle, beside the object
+
+
+def test_free_space_sampling_acts_in_eval_mode_only_and_is_seeded(config, batch):
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    torch.manual_seed(0)
+    free = ParagonModel(config.replace(free_space=True))
+    sampled = ParagonModel(config.replace(free_space=True, free_space_sampling=0.05))
+    sampled.load_state_dict(free.state_dict())
+    close(free(batch, generator=g()).particles, sampled(batch, generator=g()).particles)  # training mode
+    a, b = free.eval()(batch, generator=g()), sampled.eval()(batch, generator=g())
+    assert a.particles.shape == b.particles.shape and not torch.allclose(a.particles, b.particles)
+    close(b.log_weights.exp().sum(dim=-1), torch.ones(b.log_weights.shape[0]))
+    close(b.particles, sampled(batch, generator=g()).particles)
 
 
 def test_eval_particles_sets_k_in_eval_mode_only(config, batch):
