@@ -10,9 +10,9 @@ definition, and counts why particles fail: a relation, or the placement rules (o
 a reference, on another object). The full model cannot do better than this, so it separates
 "the parser and grounding are wrong" from "the GNN cannot place" in minutes (docs/model.md,
 "Where the placement fails"). The GNN's settings are the recipe's (``--recipe``, the CPU
-``pretrain`` by default: K 16, T 4, D 64, anchored decoder, free-space factor, 100 particles at
-evaluation); ``--set`` overrides ``ParagonConfig`` fields (values as JSON). Prints one JSON
-object.
+``pretrain`` by default: K 16, T 4, D 64, anchored decoder, free-space factor, 100 particles and
+free-space sampling at evaluation); ``--set`` overrides ``ParagonConfig`` fields (values as
+JSON). Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -44,7 +44,8 @@ EMBED = 64  # the relation names' embedding width (stands in for word_dim)
 # The recipe's [model] fields that shape the GNN (the rest is language and vision).
 GNN_FIELDS = (
     "num_particles", "eval_particles", "gnn_iters", "particle_dim", "particle_init_std", "anchored_decoder",
-    "scene_observation", "free_space", "free_space_temperature", "alpha_train", "alpha_eval", "sigma",
+    "scene_observation", "free_space", "free_space_temperature", "free_space_eval_temperature",
+    "free_space_sampling", "alpha_train", "alpha_eval", "sigma",
     "particles", "resampling",
 )  # fmt: skip
 

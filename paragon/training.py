@@ -57,6 +57,9 @@ from paragon_data.workspace import Workspace, WorkspaceError
 
 CHECKPOINT_FORMAT = "paragon-checkpoint/1"
 # Settings that change neither the batches nor the updates of a step: not part of a run's identity.
+# The model's parts by attribute of ``ParagonModel`` (``train.freeze`` names them); a part the
+# config leaves out (no crop CNN with CLIP, no parser without soft parsing) freezes nothing.
+MODEL_PARTS = ("crop_cnn", "parser", "grounding", "gnn", "relation_head")
 NON_IDENTITY = (
     "max_steps", "max_minutes", "device", "num_threads", "log_every", "checkpoint_every", "keep_checkpoints",
 )  # fmt: skip
@@ -121,6 +124,8 @@ class TrainConfig:
         keep_checkpoints: newest step checkpoints kept on disk (0 = all); ``best.pt`` is kept.
         seed: the run seed (data order, particle draws, initial weights).
         device: ``cpu``, ``cuda``, ``cuda:1`` ...; num_threads: torch CPU threads (0 = default).
+        freeze: parts of the model whose weights the run leaves as they are (``MODEL_PARTS``),
+            e.g. ``["gnn", "crop_cnn"]`` to fine-tune only how instructions are read.
     """
 
     max_steps: int = 2000
@@ -141,8 +146,12 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     num_threads: int = 0
+    freeze: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        unknown = sorted(set(self.freeze) - set(MODEL_PARTS))
+        if unknown:
+            raise ValueError(f"train.freeze: unknown part(s) {', '.join(unknown)}; parts: {', '.join(MODEL_PARTS)}")
         for name in ("max_steps", "batch_size", "log_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name}={getattr(self, name)}: expected >= 1")
@@ -623,7 +632,11 @@ def _train(
                 f"(a [model] override changes its shape?): {error}"
             ) from error
     model.to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    for part in cfg.freeze:
+        if getattr(model, part) is not None:
+            getattr(model, part).requires_grad_(False)
+    trained = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(trained, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
     start_step, best_val, bad_evals = 0, math.inf, 0
     if existing and resume:
         state = _torch_load(existing[-1], device)

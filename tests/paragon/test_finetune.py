@@ -33,6 +33,7 @@ def test_shipped_human_recipe_reads_the_human_split_with_early_stopping() -> Non
     recipe = load_recipe("human")
     assert (recipe.data.source, recipe.data.split, recipe.data.val_split) == ("human", "train", "val")
     assert recipe.train.eval_every > 0 and recipe.train.patience > 0
+    assert recipe.train.freeze == ("gnn", "crop_cnn"), "fine-tuning adapts how instructions are read"
     assert recipe.model == {}, "fine-tuning keeps the parent's model config"
     assert load_recipe("finetune/human.toml") == recipe
 
@@ -83,6 +84,19 @@ def test_re_running_a_finished_finetune_does_nothing_and_resume_extends(ws: Work
         again(3)  # more steps of the same run: only with resume
     third = again(3, resume=True)
     assert third.run_id == first.run_id and third.training.start_step == 2 and third.training.step == 3
+
+
+def test_frozen_parts_keep_the_parents_weights(ws: Workspace, runs: tuple[str, str]) -> None:
+    frozen = ["train.freeze=['gnn', 'crop_cnn']"]
+    result = finetune(ws, runs[0], "human", FAST + frozen, source="collected", max_steps=2, progress=False)
+    parent = torch.load(resolve_checkpoint(ws, runs[0]), weights_only=False)["model_state"]
+    child = torch.load(result.checkpoint, weights_only=False)["model_state"]
+    for name, value in child.items():
+        same = torch.equal(value, parent[name])
+        assert same if name.startswith(("gnn.", "crop_cnn.")) else True, name
+    assert not all(torch.equal(child[n], parent[n]) for n in child if n.startswith(("parser.", "grounding.")))
+    with pytest.raises(ValueError, match="unknown part.*decoder.*parts: crop_cnn"):
+        finetune(ws, runs[0], "human", FAST + ["train.freeze=['decoder']"], source="collected", progress=False)
 
 
 def test_human_source_with_only_simulated_answers_points_to_collected(ws: Workspace, runs: tuple[str, str]) -> None:
