@@ -56,10 +56,10 @@ from paragon_data import __version__
 from paragon_data.workspace import Workspace, WorkspaceError
 
 CHECKPOINT_FORMAT = "paragon-checkpoint/1"
-# Settings that change neither the batches nor the updates of a step: not part of a run's identity.
 # The model's parts by attribute of ``ParagonModel`` (``train.freeze`` names them); a part the
 # config leaves out (no crop CNN with CLIP, no parser without soft parsing) freezes nothing.
 MODEL_PARTS = ("crop_cnn", "parser", "grounding", "gnn", "relation_head")
+# Settings that change neither the batches nor the updates of a step: not part of a run's identity.
 NON_IDENTITY = (
     "max_steps", "max_minutes", "device", "num_threads", "log_every", "checkpoint_every", "keep_checkpoints",
 )  # fmt: skip
@@ -71,7 +71,12 @@ NON_IDENTITY = (
 
 @dataclass(frozen=True)
 class DataRecipe:
-    """Which examples train the model and which validate it (``[data]``)."""
+    """Which examples train the model and which validate it (``[data]``).
+
+    ``rehearsal`` is the share of every batch drawn from the structured training data (template
+    instructions of the train split, HIT scenes left out): a fine-tune then keeps practising what
+    pretraining taught while it adapts to human instructions (0 = off).
+    """
 
     split: str = "train"
     source: str = "template"
@@ -79,10 +84,12 @@ class DataRecipe:
     exclude_hit_scenes: bool = False
     val_split: str = ""
     val_fraction: float = 0.0
+    rehearsal: float = 0.0
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"data.val_fraction={self.val_fraction}: expected a fraction in [0, 1)")
+        for name in ("val_fraction", "rehearsal"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"data.{name}={getattr(self, name)}: expected a fraction in [0, 1)")
         if self.val_split and self.val_fraction:
             raise ValueError("data.val_split and data.val_fraction: choose one source of validation data")
         self.selection()
@@ -94,6 +101,9 @@ class DataRecipe:
             limit=self.limit,
             exclude_hit_scenes=self.exclude_hit_scenes,
         )
+
+    def rehearsal_selection(self) -> DataSelection | None:
+        return DataSelection(split="train", exclude_hit_scenes=True) if self.rehearsal else None
 
     def val_selection(self) -> DataSelection | None:
         if not self.val_split:
@@ -445,6 +455,19 @@ def batch_indices(n: int, batch_size: int, step: int, seed: int) -> np.ndarray:
     return np.array(out, dtype=np.int64)
 
 
+def step_examples(
+    examples: list[Example], rehearsal: list[Example], share: float, cfg: TrainConfig, step: int
+) -> list[Example]:
+    """The batch of step ``step``: ``batch_size`` examples, ``int(share * batch_size)`` of them
+    from the rehearsal examples (their own permutations, so either stream resumes exactly)."""
+    n_rehearsed = int(share * cfg.batch_size) if rehearsal else 0
+    chosen = [examples[i] for i in batch_indices(len(examples), cfg.batch_size - n_rehearsed, step, cfg.seed)]
+    if n_rehearsed:
+        extra = batch_indices(len(rehearsal), n_rehearsed, step, seed_for(cfg.seed, 0x5EED))
+        chosen += [rehearsal[i] for i in extra]
+    return chosen
+
+
 def split_validation(examples: list[Example], fraction: float, seed: int) -> tuple[list[Example], list[Example]]:
     """Hold out ``fraction`` of the scenes (never split one scene across both sides)."""
     scenes = sorted({ex.task.scene_id for ex in examples})
@@ -606,12 +629,17 @@ def _train(
     # Rank 0 fills the cache first; the others then read it; nobody reads while rank 0 writes.
     examples: list[Example] = []
     val_examples: list[Example] = []
+    rehearsal: list[Example] = []
     for turn in (True, False):
         if dist.main == turn:
             examples = prepare_examples(workspace, selection, encoders)
             if recipe.data.val_selection() is not None:
                 val_examples = prepare_examples(workspace, recipe.data.val_selection(), encoders)
+            if recipe.data.rehearsal_selection() is not None:
+                rehearsal = prepare_examples(workspace, recipe.data.rehearsal_selection(), encoders)
         dist.barrier()
+    if recipe.data.rehearsal and not rehearsal:
+        raise ValueError(f"data.rehearsal={recipe.data.rehearsal}: no structured training examples to rehearse")
     if recipe.data.val_fraction:
         examples, val_examples = split_validation(examples, recipe.data.val_fraction, cfg.seed)
     if not examples:
@@ -723,10 +751,8 @@ def _train(
             lr = cfg.lr_at(step)
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            idx = batch_indices(len(examples), cfg.batch_size, step, cfg.seed)
-            if dist.active:
-                idx = idx[dist.rank :: dist.world]
-            batch = collate([examples[i] for i in idx], device)
+            chosen = step_examples(examples, rehearsal, recipe.data.rehearsal, cfg, step)[dist.rank :: dist.world]
+            batch = collate(chosen, device)
             generator = torch.Generator(device=device).manual_seed(seed_for(cfg.seed, step, dist.rank))
             output = net(batch, alpha=config.alpha(True), generator=generator)
             loss, parts = paragon_loss(output, batch, config)
@@ -739,8 +765,8 @@ def _train(
             for name, value in parts.items():
                 window[name] = window.get(name, 0.0) + float(dist.mean(value))
             window_steps += 1
-            window_samples += len(idx) * dist.world
-            total_samples += len(idx) * dist.world
+            window_samples += len(chosen) * dist.world
+            total_samples += len(chosen) * dist.world
             if not math.isfinite(float(parts["loss"])):
                 raise FloatingPointError(f"run {run_id}: the loss became {float(parts['loss'])} at step {step}")
 

@@ -124,6 +124,8 @@ def evaluate(
     console.print(
         _metrics_table(results, f"success (%) on {source}/{split}, mean ± std over {repeats} repeats", relations)
     )
+    if inference:
+        console.print("inference settings: " + ", ".join(f"{k}={v}" for k, v in sorted(inference.items())))
     console.print("stored in evaluation_runs, evaluation_metrics and predictions")
 
 

@@ -179,6 +179,10 @@ def test_cli_train_evaluate_predict(tmp_path: Path, ws: Workspace, clip: Path) -
     assert f"evaluating {run_id}" in result.output and f"{2 * n_test}/{2 * n_test}" in result.output  # the bar
     quiet = runner.invoke(app, ["evaluate", "-w", str(ws.root), "--ckpt", run_id, "--repeats", "2", "--no-progress"])
     assert quiet.exit_code == 0 and "evaluating" not in quiet.output
+    wider = runner.invoke(
+        app, ["evaluate", "-w", str(ws.root), "--ckpt", run_id, "--set", "model.eval_particles=12", "--no-progress"]
+    )
+    assert wider.exit_code == 0 and "inference settings: eval_particles=12" in wider.output, wider.output
     learnt = runner.invoke(app, ["evaluate", "-w", str(ws.root), "--ckpt", run_id, "--set", "model.gnn_iters=2"])
     assert learnt.exit_code == 2 and "gnn_iters: not an inference setting" in learnt.output
 

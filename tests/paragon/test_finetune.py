@@ -99,6 +99,14 @@ def test_frozen_parts_keep_the_parents_weights(ws: Workspace, runs: tuple[str, s
         finetune(ws, runs[0], "human", FAST + ["train.freeze=['decoder']"], source="collected", progress=False)
 
 
+def test_rehearsal_fine_tunes_on_structured_examples_too(ws: Workspace, runs: tuple[str, str]) -> None:
+    result = finetune(ws, runs[0], "human", FAST + ["data.rehearsal=0.5"], source="collected", max_steps=2,
+                      progress=False)  # fmt: skip
+    assert result.training is not None and result.training.step == 2
+    state = torch.load(result.checkpoint, weights_only=False)
+    assert state["recipe"]["data"]["rehearsal"] == 0.5
+
+
 def test_human_source_with_only_simulated_answers_points_to_collected(ws: Workspace, runs: tuple[str, str]) -> None:
     with pytest.raises(ValueError, match="--source collected"):
         finetune(ws, runs[0], "human", max_steps=1, progress=False)

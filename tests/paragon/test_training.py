@@ -17,6 +17,7 @@ from paragon.training import (
     load_recipe,
     recipe_path,
     resolve_checkpoint,
+    step_examples,
     train,
 )
 from paragon_data.workspace import Workspace
@@ -68,6 +69,20 @@ def test_schedule_and_batch_order_are_deterministic() -> None:
     assert np.array_equal(steps[2], batch_indices(10, 4, 2, seed=3))
     first_epoch = np.concatenate(steps)[:10]
     assert sorted(first_epoch.tolist()) == list(range(10))  # an epoch visits every example once
+
+
+def test_rehearsal_mixes_a_fixed_share_of_structured_examples_into_every_batch() -> None:
+    human, structured = [f"h{i}" for i in range(10)], [f"s{i}" for i in range(50)]
+    cfg = TrainConfig(batch_size=8)
+    batches = [step_examples(human, structured, 0.25, cfg, s) for s in range(5)]
+    assert all(len(b) == 8 and sum(x.startswith("s") for x in b) == 2 for b in batches)
+    assert batches[3] == step_examples(human, structured, 0.25, cfg, 3)  # a resumed run draws the same
+    first_epoch = [x for b in batches[:2] for x in b if x.startswith("h")][:10]
+    assert sorted(first_epoch) == sorted(human)  # the human examples still go round epoch by epoch
+    assert step_examples(human, [], 0.25, cfg, 0) == step_examples(human, structured, 0.0, cfg, 0)
+    assert all(x.startswith("h") for x in step_examples(human, structured, 0.0, cfg, 0))
+    with pytest.raises(ValueError, match="data.rehearsal"):
+        Recipe.from_dict({"name": "r", "data": {"rehearsal": 1.0}})
 
 
 def test_three_steps_checkpoint_log_and_resume(ws: Workspace, clip: Path) -> None:

@@ -233,3 +233,17 @@ def test_structured_runs_only_and_ablations_side_by_side(tmp_path_factory: pytes
     flags = {row["eval_id"]: row["flags"]["soft_parsing"] for row in ablation["rows"]}
     assert sorted(flags.values()) == [False, True]
     assert 'class="metrics ablation-table"' in html
+
+
+def test_an_evaluation_with_inference_overrides_shows_them(
+    runs: tuple[str, str], tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    from paragon.data import DataSelection
+    from paragon.evaluation import evaluate
+
+    ws = copy_demo(tmp_path_factory.getbasetemp(), tmp_path_factory.mktemp("report-inference") / "ws")
+    result = evaluate(ws, runs[0], DataSelection(split="test", limit=8), repeats=1, inference={"eval_particles": 12})
+    out = tmp_path_factory.mktemp("report-inference-out") / "report.html"
+    write_report(ws, [result.eval_id], out, gallery_size=1)
+    html = out.read_text(encoding="utf-8")
+    assert result.eval_id in html and "<small>eval_particles=12</small>" in html
