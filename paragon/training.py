@@ -44,7 +44,7 @@ import tomllib
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -303,14 +303,25 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return section, key, value
 
 
+def check_inference_fields(names: Iterable[str]) -> None:
+    """Raise unless every name is an inference setting (``INFERENCE_FIELDS``)."""
+    learnt = sorted(set(names) - set(INFERENCE_FIELDS))
+    if learnt:
+        raise ValueError(
+            f"{', '.join(learnt)}: not an inference setting; evaluation may change only {', '.join(INFERENCE_FIELDS)}"
+        )
+
+
 def inference_overrides(overrides: Sequence[str]) -> dict[str, Any]:
-    """``model.key=value`` overrides of a checkpoint's inference settings (for ``evaluate``)."""
+    """``model.key=value`` overrides of a checkpoint's inference settings (for ``evaluate``),
+    checked as they are read, so a script fails before its work rather than after it."""
     out = {}
     for text in overrides:
         section, key, value = parse_override(text)
         if section != "model":
             raise ValueError(f"override {text!r}: evaluation overrides model settings only (model.key=value)")
         out[key] = value
+    check_inference_fields(out)
     return out
 
 
@@ -388,12 +399,7 @@ def load_checkpoint(path: str | Path, device: str = "cpu", inference: Mapping[st
         raise ValueError(f"{path} is not a paragon checkpoint (format {state.get('format')!r})")
     config = ParagonConfig.from_dict(state["model_config"])
     if inference:
-        learnt = sorted(set(inference) - set(INFERENCE_FIELDS))
-        if learnt:
-            raise ValueError(
-                f"{', '.join(learnt)}: not an inference setting; "
-                f"evaluation may change only {', '.join(INFERENCE_FIELDS)}"
-            )
+        check_inference_fields(inference)
         config = config.replace(**inference)
     model = ParagonModel(config)
     try:
