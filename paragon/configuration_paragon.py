@@ -42,6 +42,7 @@ class ParagonConfig:
     # Soft parsing.
     struct_dim: int = 64
     position_encoding: bool = True
+    parser_words: bool = False  # the MPNN's node features also read the words (added by fine-tuning)
     mpnn_layers: int = 5
     mpnn_aggr: str = "max"
     num_slots: int = 4
@@ -50,11 +51,13 @@ class ParagonConfig:
     object_attention: str = "slot"
     recovery_hidden: int = 256
     recovery_weight: float = 10.0
+    relation_adapter: int = 0  # hidden width of the residual adapter on relation phrases; 0: none
 
     # Grounding.
     ground_dim: int = 256
     logit_scale_init: float = math.log(1 / 0.07)
     logit_scale_max: float = math.log(100.0)
+    grounding_position: bool = False  # a phrase-dependent term on the objects' places ("the bowl on the left")
 
     # Particle mean-field GNN.
     num_particles: int = 100
@@ -127,6 +130,8 @@ class ParagonConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.sigma <= 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
+        if not isinstance(self.relation_adapter, int) or self.relation_adapter < 0:
+            raise ValueError(f"relation_adapter must be an integer >= 0, got {self.relation_adapter!r}")
         if not isinstance(self.eval_particles, int) or self.eval_particles < 0:
             raise ValueError(f"eval_particles must be an integer >= 0, got {self.eval_particles!r}")
         if self.free_space_temperature <= 0:

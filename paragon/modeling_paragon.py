@@ -88,11 +88,14 @@ class DependencyMPNN(nn.Module):
     attention-weighted sums), plus :math:`P_i`, a fixed sinusoidal encoding of the token's
     position (``position_encoding``; zero when off). Without it two nouns in the same grammatical
     role get the same features, so slots cannot tell "the ball" from "the box" and every slot's
-    relation attention came out the same (measured: docs/model.md, "Token positions").
+    relation attention came out the same (measured: docs/model.md, "Token positions"). With
+    ``parser_words`` the node features also get :math:`W\,\mathrm{LN}(\omega_i)`, the token's
+    word embedding projected, with :math:`W = 0` when added: fine-tuning can then learn lexical
+    cues ("than", "closer") that crowd syntax needs, starting from the word-blind parser.
 
     Shapes:
         pos_ids (B, L), token_mask (B, L), edge_index (2, E) over flattened slots b * L + l,
-        edge_type (E,) -> (B, L, S), zero at padding.
+        edge_type (E,), word_emb (B, L, Dw) or None -> (B, L, S), zero at padding.
     """
 
     def __init__(self, config: ParagonConfig):
@@ -105,10 +108,21 @@ class DependencyMPNN(nn.Module):
         self.message = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
         self.update = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
         self.norm = nn.ModuleList(nn.LayerNorm(dim) for _ in range(config.mpnn_layers))
+        self.words = None
+        if config.parser_words:
+            self.words = nn.Sequential(nn.LayerNorm(config.word_dim), nn.Linear(config.word_dim, dim))
+            nn.init.zeros_(self.words[1].weight)
+            nn.init.zeros_(self.words[1].bias)
 
-    def forward(self, pos_ids: Tensor, token_mask: Tensor, edge_index: Tensor, edge_type: Tensor) -> Tensor:
+    def forward(
+        self, pos_ids: Tensor, token_mask: Tensor, edge_index: Tensor, edge_type: Tensor, word_emb: Tensor | None = None
+    ) -> Tensor:
         B, L = pos_ids.shape
         h = self.pos_emb(pos_ids)  # (B, L, S)
+        if self.words is not None:
+            if word_emb is None:
+                raise ValueError("parser_words needs word_emb (B, L, Dw)")
+            h = h + self.words(word_emb)
         if self.position_encoding:
             h = h + sinusoidal_positions(L, h.shape[-1], h.device, h.dtype)
         h = h.reshape(B * L, -1)  # (B*L, S)
@@ -271,7 +285,7 @@ class SoftParser(nn.Module):
         edge_type: Tensor,
         generator: torch.Generator | None = None,
     ) -> Triplets:
-        x = self.mpnn(pos_ids, token_mask, edge_index, edge_type)  # (B, L, S)
+        x = self.mpnn(pos_ids, token_mask, edge_index, edge_type, word_emb)  # (B, L, S)
         a_subj = masked_softmax(self.subject(x).squeeze(-1), token_mask)  # (B, L)
         slots, a_obj = self.slots(x, token_mask, generator)  # (B, N, S), (B, N, L)
         if self.object_mha is not None:
@@ -284,6 +298,40 @@ class SoftParser(nn.Module):
         )  # (B, L, Dw)
         recovery = self.recovery(per_token, word_emb, token_mask)
         return Triplets(a_subj, a_obj, a_rel, subj, obj, rel, recovery)
+
+
+class RelationAdapter(nn.Module):
+    r"""A residual map on the relation phrases' embeddings, the identity when it is added.
+
+    .. math::
+        r'_n = r_n + W_2\,\mathrm{ReLU}(W_1\,\mathrm{LN}(r_n)), \qquad W_2 = 0,\ b_2 = 0 \text{ at init}
+
+    Relation phrases are sums of frozen word embeddings and the GNN reads them through its edge
+    networks, so with the GNN frozen (fine-tuning) a new way of saying a relation ("above" for
+    behind) has nowhere to be learnt. The adapter is that place: a fine-tuning recipe adds it to a
+    parent that has none (``[model] relation_adapter = H``), and the model starts out computing
+    exactly the parent's function (docs/training.md, "Relation adapter").
+
+    Shapes:
+        relation_emb (B, N, Dw) -> (B, N, Dw).
+    """
+
+    def __init__(self, config: ParagonConfig):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.LayerNorm(config.word_dim),
+            nn.Linear(config.word_dim, config.relation_adapter),
+            nn.ReLU(),
+            nn.Linear(config.relation_adapter, config.word_dim),
+        )
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, relation_emb: Tensor) -> Tensor:
+        return relation_emb + self.net(relation_emb)
 
 
 def sentence_triplets(word_emb: Tensor, token_mask: Tensor, num_slots: int) -> Triplets:
@@ -310,10 +358,16 @@ class Grounding(nn.Module):
         \Psi\,\mathrm{LN}(\varphi_i))\big)
 
     over real objects m only, with the learnable log-scale :math:`\lambda` initialised at
-    log(1/0.07) and clamped at ``logit_scale_max`` (CLIP's convention).
+    log(1/0.07) and clamped at ``logit_scale_max`` (CLIP's convention). With
+    ``grounding_position`` the logits get a phrase-dependent term on each object's place,
+    :math:`+\,\hat t_i^\top P\,y_m` (:math:`\hat t_i` the normalised phrase projection, :math:`y_m`
+    the table position and pixel box): a linear preference for one direction, which among the
+    objects that match a phrase picks the one "on the left" or "at the back". :math:`P = 0` when
+    the term is added, so a trained model that gets it (fine-tuning) keeps its beliefs.
 
     Shapes:
-        phrases (B, P, Dw), obj_feat (B, O, Dv), obj_mask (B, O) -> logits (B, P, O), beliefs (B, P, O).
+        phrases (B, P, Dw), obj_feat (B, O, Dv), obj_mask (B, O), obj_geom (B, O, 6) or None
+        -> logits (B, P, O), beliefs (B, P, O).
     """
 
     def __init__(self, config: ParagonConfig):
@@ -321,16 +375,26 @@ class Grounding(nn.Module):
         self.text = nn.Sequential(nn.LayerNorm(config.word_dim), nn.Linear(config.word_dim, config.ground_dim))
         self.visual = nn.Sequential(nn.LayerNorm(config.visual_dim), nn.Linear(config.visual_dim, config.ground_dim))
         self.logit_scale = nn.Parameter(torch.empty(()))
+        self.position = nn.Linear(6, config.ground_dim) if config.grounding_position else None
         self.scale_init, self.scale_max = config.logit_scale_init, config.logit_scale_max
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
         nn.init.constant_(self.logit_scale, self.scale_init)
+        if self.position is not None:
+            nn.init.zeros_(self.position.weight)
+            nn.init.zeros_(self.position.bias)
 
-    def forward(self, phrases: Tensor, obj_feat: Tensor, obj_mask: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, phrases: Tensor, obj_feat: Tensor, obj_mask: Tensor, obj_geom: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         t = F.normalize(self.text(phrases), dim=-1)  # (B, P, G)
         v = F.normalize(self.visual(obj_feat), dim=-1)  # (B, O, G)
         logits = self.logit_scale.clamp(max=self.scale_max).exp() * (t @ v.transpose(1, 2))  # (B, P, O)
+        if self.position is not None:
+            if obj_geom is None:
+                raise ValueError("grounding_position needs obj_geom (B, O, 6): the objects' positions and boxes")
+            logits = logits + t @ self.position(obj_geom).transpose(1, 2)  # (B, P, O)
         mask = obj_mask[:, None, :]
         return masked_logits(logits, mask), masked_softmax(logits, mask)
 
@@ -682,6 +746,7 @@ class ParagonModel(nn.Module):
         self.config = config
         self.crop_cnn = CropCNN(config) if config.vision_encoder == "crop_cnn" else None
         self.parser = SoftParser(config) if config.soft_parsing else None
+        self.relation_adapter = RelationAdapter(config) if config.relation_adapter else None
         self.grounding = Grounding(config)
         self.gnn = ParticleGNN(config)
         self.relation_head = (
@@ -709,11 +774,13 @@ class ParagonModel(nn.Module):
         else:
             t = sentence_triplets(words, token_mask, self.config.num_slots)
         phrases = torch.cat([t.subject_emb[:, None], t.object_emb], dim=1)  # (B, 1 + N, Dw)
-        logits, belief = self.grounding(phrases, self.object_features(batch), obj_mask)  # (B, 1 + N, O)
-        relation_logits = None if self.relation_head is None else self.relation_head(t.relation_emb)  # (B, N, C + 1)
+        geom = torch.cat([batch["obj_pos"], batch["obj_box"]], dim=-1)  # (B, O, 6)
+        logits, belief = self.grounding(phrases, self.object_features(batch), obj_mask, geom)  # (B, 1 + N, O)
+        relations = t.relation_emb if self.relation_adapter is None else self.relation_adapter(t.relation_emb)
+        relation_logits = None if self.relation_head is None else self.relation_head(relations)  # (B, N, C + 1)
         slot_weight = None if relation_logits is None else 1 - torch.softmax(relation_logits, dim=-1)[..., -1]
         particles, log_weights = self.gnn(
-            t.relation_emb,
+            relations,
             belief[:, 1:],
             batch["obj_pos"],
             batch["obj_box"],

@@ -58,7 +58,10 @@ from paragon_data.workspace import Workspace, WorkspaceError
 CHECKPOINT_FORMAT = "paragon-checkpoint/1"
 # The model's parts by attribute of ``ParagonModel`` (``train.freeze`` names them); a part the
 # config leaves out (no crop CNN with CLIP, no parser without soft parsing) freezes nothing.
-MODEL_PARTS = ("crop_cnn", "parser", "grounding", "gnn", "relation_head")
+MODEL_PARTS = ("crop_cnn", "parser", "relation_adapter", "grounding", "gnn", "relation_head")
+# Parameters (by name prefix) a fine-tuning recipe may add to a parent that lacks them: each is
+# the identity when new, so the child starts out computing exactly the parent's function.
+ADDABLE_PARTS = ("relation_adapter.", "grounding.position.", "parser.mpnn.words.")
 # Settings that change neither the batches nor the updates of a step: not part of a run's identity.
 NON_IDENTITY = (
     "max_steps", "max_minutes", "device", "num_threads", "log_every", "checkpoint_every", "keep_checkpoints",
@@ -136,6 +139,8 @@ class TrainConfig:
         device: ``cpu``, ``cuda``, ``cuda:1`` ...; num_threads: torch CPU threads (0 = default).
         freeze: parts of the model whose weights the run leaves as they are (``MODEL_PARTS``),
             e.g. ``["gnn", "crop_cnn"]`` to fine-tune only how instructions are read.
+        unfreeze: sub-modules of frozen parts that the run trains all the same, by their dotted
+            name, e.g. ``["gnn.edge_fwd", "gnn.edge_rev"]``: the GNN's reading of relations.
     """
 
     max_steps: int = 2000
@@ -157,11 +162,18 @@ class TrainConfig:
     device: str = "cpu"
     num_threads: int = 0
     freeze: tuple[str, ...] = ()
+    unfreeze: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.freeze) - set(MODEL_PARTS))
         if unknown:
             raise ValueError(f"train.freeze: unknown part(s) {', '.join(unknown)}; parts: {', '.join(MODEL_PARTS)}")
+        loose = [name for name in self.unfreeze if name.split(".")[0] not in self.freeze or "." not in name]
+        if loose:
+            raise ValueError(
+                f"train.unfreeze: {', '.join(loose)} is not a sub-module of a frozen part "
+                f"(freeze = {list(self.freeze)}); name it as part.sub, e.g. gnn.edge_fwd"
+            )
         for name in ("max_steps", "batch_size", "log_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name}={getattr(self, name)}: expected >= 1")
@@ -445,6 +457,37 @@ class TrainResult:
     n_examples: int
 
 
+def load_parent(model: torch.nn.Module, state: Mapping[str, torch.Tensor], parent: str | None) -> None:
+    """The parent checkpoint's weights into ``model``; parts of ``ADDABLE_PARTS`` that the
+    parent lacks keep their (identity) initialisation. Anything else that does not fit is an error."""
+    try:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+    except RuntimeError as error:
+        raise ValueError(
+            f"the parent checkpoint {parent} does not fit the model the recipe describes "
+            f"(a [model] override changes its shape?): {error}"
+        ) from error
+    missing = [k for k in missing if not k.startswith(ADDABLE_PARTS)]
+    if missing or unexpected:
+        raise ValueError(
+            f"the parent checkpoint {parent} does not fit the model the recipe describes "
+            f"(a [model] override adds or removes a part?): missing {missing or 'nothing'}, "
+            f"unexpected {unexpected or 'nothing'}"
+        )
+
+
+def freeze_parts(model: torch.nn.Module, freeze: Sequence[str], unfreeze: Sequence[str] = ()) -> None:
+    """Stop gradients to the ``freeze`` parts, except the ``unfreeze`` sub-modules inside them."""
+    for part in freeze:
+        if getattr(model, part) is not None:
+            getattr(model, part).requires_grad_(False)
+    for name in unfreeze:
+        try:
+            model.get_submodule(name).requires_grad_(True)
+        except AttributeError:
+            raise ValueError(f"train.unfreeze: the model has no sub-module {name!r}") from None
+
+
 def seed_for(*parts: int) -> int:
     """A 63-bit seed derived from integers (run seed, step ...), stable across platforms."""
     return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(2, np.uint64)[0] >> 1)
@@ -658,17 +701,9 @@ def _train(
     torch.manual_seed(seed_for(cfg.seed, 0xC0FFEE))  # initial weights depend on the run seed only
     model = ParagonModel(config)
     if parent_state is not None:
-        try:
-            model.load_state_dict(parent_state["model_state"])
-        except RuntimeError as error:
-            raise ValueError(
-                f"the parent checkpoint {parent_rel} does not fit the model the recipe describes "
-                f"(a [model] override changes its shape?): {error}"
-            ) from error
+        load_parent(model, parent_state["model_state"], parent_rel)
     model.to(device)
-    for part in cfg.freeze:
-        if getattr(model, part) is not None:
-            getattr(model, part).requires_grad_(False)
+    freeze_parts(model, cfg.freeze, cfg.unfreeze)
     trained = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(trained, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
     start_step, best_val, bad_evals = 0, math.inf, 0

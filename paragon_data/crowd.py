@@ -37,7 +37,7 @@ import csv
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, astuple, dataclass, field
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -165,9 +165,12 @@ def mturk_like_id(*parts: object, length: int = 30) -> str:
     return text[:length]
 
 
-def worker_id_for(seed: int, index: int) -> str:
-    """WorkerId of simulated worker ``index``: "SIM" + 11 characters; the same pool for every batch of a seed."""
-    return WORKER_PREFIX + mturk_like_id("worker", seed, index, length=11)
+def worker_id_for(config: CrowdConfig, index: int) -> str:
+    """WorkerId of simulated worker ``index``: "SIM" + 11 characters. It hashes the whole crowd
+    config, which defines the persona (a pool of another size deals the bad kinds anew): batches
+    simulated with the same crowd share its workers, and another crowd never reuses their ids
+    (QC's worker statistics would otherwise join two different people)."""
+    return WORKER_PREFIX + mturk_like_id("worker", *astuple(config), index, length=11)
 
 
 def _batch_number(batch_id: str) -> int:
@@ -216,7 +219,7 @@ def _history(rng: np.random.Generator, good: bool) -> tuple[tuple[int, int], tup
 
 
 def make_personas(config: CrowdConfig) -> list[Persona]:
-    """The worker pool of ``config``: the same seed gives the same workers in every batch."""
+    """The worker pool of ``config``: the same crowd settings give the same workers in every batch."""
     n_bad = int(config.bad_fraction * config.workers + 0.5)  # half up
     pool_rng = np.random.default_rng([config.seed, 0])
     bad_indices = [int(i) for i in pool_rng.permutation(config.workers)[:n_bad]]
@@ -231,7 +234,7 @@ def make_personas(config: CrowdConfig) -> list[Persona]:
         speed = float(config.mean_seconds_per_pair * rng.lognormal(0.0, 0.3))
         personas.append(
             Persona(
-                worker_id=worker_id_for(config.seed, index),
+                worker_id=worker_id_for(config, index),
                 index=index,
                 kind=kind,
                 style=STYLES[int(rng.choice(len(STYLES), p=[0.32, 0.28, 0.12, 0.16, 0.12]))],

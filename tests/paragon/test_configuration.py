@@ -31,6 +31,8 @@ def test_defaults_are_the_papers_numbers():
         {"free_space_sampling": -0.1},
         {"free_space_eval_temperature": -0.001},
         {"free_space_sampling": 0.05},
+        {"relation_adapter": -1},
+        {"relation_adapter": 1.5},
     ],
 )
 def test_invalid_values_are_rejected(changes):

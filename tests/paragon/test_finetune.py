@@ -99,6 +99,41 @@ def test_frozen_parts_keep_the_parents_weights(ws: Workspace, runs: tuple[str, s
         finetune(ws, runs[0], "human", FAST + ["train.freeze=['decoder']"], source="collected", progress=False)
 
 
+def test_unfrozen_sub_modules_of_a_frozen_part_learn(ws: Workspace, runs: tuple[str, str]) -> None:
+    frozen = ["train.freeze=['gnn', 'crop_cnn']", "train.unfreeze=['gnn.edge_fwd', 'gnn.edge_rev']"]
+    result = finetune(ws, runs[0], "human", FAST + frozen, source="collected", max_steps=2, progress=False)
+    parent = torch.load(resolve_checkpoint(ws, runs[0]), weights_only=False)["model_state"]
+    child = torch.load(result.checkpoint, weights_only=False)["model_state"]
+    gnn = [n for n in child if n.startswith("gnn.")]
+    moved = {n for n in gnn if not torch.equal(child[n], parent[n])}
+    assert moved and all(n.startswith(("gnn.edge_fwd.", "gnn.edge_rev.")) for n in moved), moved
+    with pytest.raises(ValueError, match="no sub-module 'gnn.edges'"):
+        finetune(ws, runs[0], "human", FAST + [frozen[0], "train.unfreeze=['gnn.edges']"], source="collected",
+                 progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="parser.mpnn is not a sub-module of a frozen part"):
+        finetune(ws, runs[0], "human", FAST + [frozen[0], "train.unfreeze=['parser.mpnn']"], source="collected",
+                 progress=False)  # fmt: skip
+
+
+def test_fine_tuning_adds_the_relation_adapter_and_grounding_position(ws: Workspace, runs: tuple[str, str]) -> None:
+    added = ["model.relation_adapter=8", "model.grounding_position=true", "train.freeze=['gnn', 'crop_cnn']"]
+    result = finetune(ws, runs[0], "human", FAST + added, source="collected", max_steps=2, progress=False)
+    state = torch.load(result.checkpoint, weights_only=False)
+    parent = torch.load(resolve_checkpoint(ws, runs[0]), weights_only=False)["model_state"]
+    assert (state["model_config"]["relation_adapter"], state["model_config"]["grounding_position"]) == (8, True)
+    new = {n for n in state["model_state"] if n not in parent}
+    assert new == {
+        "relation_adapter.net.0.weight", "relation_adapter.net.0.bias", "relation_adapter.net.1.weight",
+        "relation_adapter.net.1.bias", "relation_adapter.net.3.weight", "relation_adapter.net.3.bias",
+        "grounding.position.weight", "grounding.position.bias",
+    }  # fmt: skip
+    assert state["model_state"]["relation_adapter.net.3.weight"].abs().sum() > 0, "the adapter learnt"
+    assert all(torch.equal(state["model_state"][n], parent[n]) for n in parent if n.startswith("gnn."))
+    shape = FAST + ["model.particle_dim=7"]
+    with pytest.raises(ValueError, match="does not fit the model"):
+        finetune(ws, runs[0], "human", shape, source="collected", max_steps=1, progress=False)
+
+
 def test_rehearsal_fine_tunes_on_structured_examples_too(ws: Workspace, runs: tuple[str, str]) -> None:
     result = finetune(ws, runs[0], "human", FAST + ["data.rehearsal=0.5"], source="collected", max_steps=2,
                       progress=False)  # fmt: skip

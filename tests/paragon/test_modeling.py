@@ -97,11 +97,14 @@ def test_token_positions_tell_apart_nouns_in_the_same_role():
 # ---- masks: padding never leaks ---------------------------------------------------------------
 
 
-@pytest.mark.parametrize("object_attention", ["slot", "mha"])
-def test_padding_does_not_change_the_parser(object_attention):
-    config = small_config(object_attention=object_attention)
+@pytest.mark.parametrize("object_attention, words", [("slot", False), ("mha", False), ("slot", True)])
+def test_padding_does_not_change_the_parser(object_attention, words):
+    config = small_config(object_attention=object_attention, parser_words=words)
     one, two = padded_pair(config)
     parser = SoftParser(config).eval()
+    if words:  # a trained word projection (it starts at zero)
+        torch.nn.init.normal_(parser.mpnn.words[1].weight)
+        torch.nn.init.normal_(parser.mpnn.words[1].bias)
     a, b = parser(*parser_inputs(one)), parser(*parser_inputs(two))
     n = one["token_mask"].shape[1]
     close(a.subject_attn, b.subject_attn[:1, :n])
@@ -483,6 +486,65 @@ def test_a_few_steps_fit_a_batch(config):
         losses.append(parts["loss"].item())
     assert set(parts) == {"nll", "recovery", "subject", "loss"}
     assert sum(losses[-5:]) < 0.5 * sum(losses[:5])
+
+
+# ---- parts a fine-tuning run adds -----------------------------------------------------------
+
+
+def test_added_relation_adapter_and_grounding_position_keep_the_parents_function(config, batch):
+    from paragon.training import load_parent
+
+    torch.manual_seed(0)
+    parent = ParagonModel(config).eval()
+    child = ParagonModel(config.replace(relation_adapter=8, grounding_position=True, parser_words=True)).eval()
+    load_parent(child, parent.state_dict(), "parent.pt")
+    a = parent(batch, generator=torch.Generator().manual_seed(3))
+    b = child(batch, generator=torch.Generator().manual_seed(3))
+    close(a.particles, b.particles)
+    close(a.log_weights, b.log_weights)
+    close(a.object_belief, b.object_belief)
+
+
+def test_the_added_parts_learn(config, batch):
+    torch.manual_seed(0)
+    model = ParagonModel(config.replace(relation_adapter=8, grounding_position=True, parser_words=True)).train()
+    loss, _ = paragon_loss(model(batch, generator=torch.Generator().manual_seed(1)), batch, model.config)
+    loss.backward()
+    assert model.relation_adapter.net[-1].weight.grad.abs().sum() > 0
+    assert model.grounding.position.weight.grad.abs().sum() > 0
+    assert model.parser.mpnn.words[1].weight.grad.abs().sum() > 0
+
+
+def test_grounding_position_prefers_one_direction_among_matching_objects(config):
+    grounding = Grounding(config.replace(grounding_position=True))
+    phrase = torch.randn(1, 1, config.word_dim)
+    obj_feat = torch.randn(1, 1, config.visual_dim).expand(1, 3, -1)  # three identical-looking objects
+    geom = torch.zeros(1, 3, 6)
+    geom[0, :, 0] = torch.tensor([-0.5, 0.0, 0.5])  # left to right
+    mask = torch.ones(1, 3, dtype=torch.bool)
+    _, belief = grounding(phrase, obj_feat, mask, geom)
+    close(belief, torch.full_like(belief, 1 / 3))  # added as zero: no preference yet
+    with torch.no_grad():
+        t = torch.nn.functional.normalize(grounding.text(phrase), dim=-1)[0, 0]  # (G,)
+        grounding.position.weight[:, 0] = -5.0 * t  # this phrase now means "the one on the left"
+    _, belief = grounding(phrase, obj_feat, mask, geom)
+    assert belief[0, 0].argmax() == 0 and belief[0, 0, 0] > 0.9
+    with pytest.raises(ValueError, match="obj_geom"):
+        grounding(phrase, obj_feat, mask)
+
+
+def test_a_parent_that_does_not_fit_is_a_clear_error(config):
+    from paragon.training import load_parent
+
+    parent = ParagonModel(config.replace(relation_adapter=8)).state_dict()
+    with pytest.raises(ValueError, match="adds or removes a part.*unexpected.*relation_adapter"):
+        load_parent(ParagonModel(config), parent, "parent.pt")
+    with pytest.raises(ValueError, match="changes its shape"):
+        load_parent(ParagonModel(config.replace(relation_adapter=16)), parent, "parent.pt")
+    child = ParagonModel(config.replace(relation_adapter=8))
+    del parent["grounding.text.1.weight"]
+    with pytest.raises(ValueError, match="missing.*grounding.text.1.weight"):
+        load_parent(child, parent, "parent.pt")
 
 
 def test_masked_softmax_of_an_empty_row_is_zero():

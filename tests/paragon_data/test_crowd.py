@@ -225,6 +225,13 @@ def test_personas_are_deterministic_and_varied() -> None:
     assert all(p.kind != "good" for p in C.make_personas(CrowdConfig(workers=5, bad_fraction=1.0)))
 
 
+def test_another_crowd_never_reuses_a_workers_id() -> None:
+    """A pool of another size deals the bad kinds anew: the same id must not stand for another persona."""
+    small, large = C.make_personas(CrowdConfig(workers=30)), C.make_personas(CrowdConfig(workers=60))
+    assert not {p.worker_id for p in small} & {p.worker_id for p in large}
+    assert [p.worker_id for p in C.make_personas(CrowdConfig(workers=30))] == [p.worker_id for p in small]
+
+
 def test_noise_helpers_are_reproducible() -> None:
     persona = C.make_personas(CrowdConfig(workers=1, typo_rate=1.0, bad_fraction=0.0))[0]
     noisy = C.add_noise("put the silver mug to the left of the bowl", persona, np.random.default_rng(1))
