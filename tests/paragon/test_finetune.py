@@ -34,7 +34,7 @@ def test_shipped_human_recipe_reads_the_human_split_with_early_stopping() -> Non
     assert (recipe.data.source, recipe.data.split, recipe.data.val_split) == ("human", "train", "val")
     assert recipe.train.eval_every > 0 and recipe.train.patience > 0
     assert recipe.train.freeze == ("gnn", "crop_cnn"), "fine-tuning adapts how instructions are read"
-    assert recipe.model == {}, "fine-tuning keeps the parent's model config"
+    assert recipe.model == {"parser_words": True, "relation_adapter": 128, "grounding_position": True}
     assert load_recipe("finetune/human.toml") == recipe
 
 
@@ -91,10 +91,9 @@ def test_frozen_parts_keep_the_parents_weights(ws: Workspace, runs: tuple[str, s
     result = finetune(ws, runs[0], "human", FAST + frozen, source="collected", max_steps=2, progress=False)
     parent = torch.load(resolve_checkpoint(ws, runs[0]), weights_only=False)["model_state"]
     child = torch.load(result.checkpoint, weights_only=False)["model_state"]
-    for name, value in child.items():
-        same = torch.equal(value, parent[name])
-        assert same if name.startswith(("gnn.", "crop_cnn.")) else True, name
-    assert not all(torch.equal(child[n], parent[n]) for n in child if n.startswith(("parser.", "grounding.")))
+    frozen_names = [n for n in parent if n.startswith(("gnn.", "crop_cnn."))]
+    assert frozen_names and all(torch.equal(child[n], parent[n]) for n in frozen_names)
+    assert not all(torch.equal(child[n], parent[n]) for n in parent if n.startswith(("parser.", "grounding.")))
     with pytest.raises(ValueError, match="unknown part.*decoder.*parts: crop_cnn"):
         finetune(ws, runs[0], "human", FAST + ["train.freeze=['decoder']"], source="collected", progress=False)
 
@@ -115,20 +114,25 @@ def test_unfrozen_sub_modules_of_a_frozen_part_learn(ws: Workspace, runs: tuple[
                  progress=False)  # fmt: skip
 
 
-def test_fine_tuning_adds_the_relation_adapter_and_grounding_position(ws: Workspace, runs: tuple[str, str]) -> None:
-    added = ["model.relation_adapter=8", "model.grounding_position=true", "train.freeze=['gnn', 'crop_cnn']"]
-    result = finetune(ws, runs[0], "human", FAST + added, source="collected", max_steps=2, progress=False)
+def test_the_shipped_recipe_adds_its_parts_to_a_parent_without_them(ws: Workspace, runs: tuple[str, str]) -> None:
+    result = finetune(ws, runs[0], "human", FAST, source="collected", max_steps=2, progress=False)
     state = torch.load(result.checkpoint, weights_only=False)
-    parent = torch.load(resolve_checkpoint(ws, runs[0]), weights_only=False)["model_state"]
-    assert (state["model_config"]["relation_adapter"], state["model_config"]["grounding_position"]) == (8, True)
-    new = {n for n in state["model_state"] if n not in parent}
+    parent = torch.load(resolve_checkpoint(ws, runs[0]), weights_only=False)
+    assert not parent["model_config"]["parser_words"] and not parent["model_config"]["relation_adapter"]
+    config = state["model_config"]
+    assert (config["parser_words"], config["relation_adapter"], config["grounding_position"]) == (True, 128, True)
+    new = {n for n in state["model_state"] if n not in parent["model_state"]}
     assert new == {
-        "relation_adapter.net.0.weight", "relation_adapter.net.0.bias", "relation_adapter.net.1.weight",
-        "relation_adapter.net.1.bias", "relation_adapter.net.3.weight", "relation_adapter.net.3.bias",
-        "grounding.position.weight", "grounding.position.bias",
+        "parser.mpnn.words.0.weight", "parser.mpnn.words.0.bias", "parser.mpnn.words.1.weight",
+        "parser.mpnn.words.1.bias", "relation_adapter.net.0.weight", "relation_adapter.net.0.bias",
+        "relation_adapter.net.1.weight", "relation_adapter.net.1.bias", "relation_adapter.net.3.weight",
+        "relation_adapter.net.3.bias", "grounding.position.weight", "grounding.position.bias",
     }  # fmt: skip
-    assert state["model_state"]["relation_adapter.net.3.weight"].abs().sum() > 0, "the adapter learnt"
-    assert all(torch.equal(state["model_state"][n], parent[n]) for n in parent if n.startswith("gnn."))
+    for name in ("parser.mpnn.words.1.weight", "relation_adapter.net.3.weight", "grounding.position.weight"):
+        assert state["model_state"][name].abs().sum() > 0, f"{name} learnt"
+    assert all(
+        torch.equal(state["model_state"][n], w) for n, w in parent["model_state"].items() if n.startswith("gnn.")
+    )
     shape = FAST + ["model.particle_dim=7"]
     with pytest.raises(ValueError, match="does not fit the model"):
         finetune(ws, runs[0], "human", shape, source="collected", max_steps=1, progress=False)
