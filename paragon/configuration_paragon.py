@@ -130,10 +130,9 @@ class ParagonConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.sigma <= 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
-        if not isinstance(self.relation_adapter, int) or self.relation_adapter < 0:
-            raise ValueError(f"relation_adapter must be an integer >= 0, got {self.relation_adapter!r}")
-        if not isinstance(self.eval_particles, int) or self.eval_particles < 0:
-            raise ValueError(f"eval_particles must be an integer >= 0, got {self.eval_particles!r}")
+        for name in ("relation_adapter", "eval_particles"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {getattr(self, name)!r}")
         if self.free_space_temperature <= 0:
             raise ValueError(f"free_space_temperature must be > 0, got {self.free_space_temperature}")
         if self.free_space_eval_temperature < 0:

@@ -36,6 +36,14 @@ def masked_logits(logits: Tensor, mask: Tensor) -> Tensor:
     return logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
 
 
+def zero_linear(layer: nn.Linear) -> nn.Linear:
+    """``layer`` with weight and bias at zero: the last layer of a part that is the identity (or
+    adds nothing) when fine-tuning adds it to a trained model (docs/model.md, "Parts fine-tuning adds")."""
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
 def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d_hidden), nn.ReLU(), nn.Linear(d_hidden, d_out))
 
@@ -108,11 +116,11 @@ class DependencyMPNN(nn.Module):
         self.message = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
         self.update = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
         self.norm = nn.ModuleList(nn.LayerNorm(dim) for _ in range(config.mpnn_layers))
-        self.words = None
-        if config.parser_words:
-            self.words = nn.Sequential(nn.LayerNorm(config.word_dim), nn.Linear(config.word_dim, dim))
-            nn.init.zeros_(self.words[1].weight)
-            nn.init.zeros_(self.words[1].bias)
+        self.words = (
+            nn.Sequential(nn.LayerNorm(config.word_dim), zero_linear(nn.Linear(config.word_dim, dim)))
+            if config.parser_words
+            else None
+        )
 
     def forward(
         self, pos_ids: Tensor, token_mask: Tensor, edge_index: Tensor, edge_type: Tensor, word_emb: Tensor | None = None
@@ -310,7 +318,7 @@ class RelationAdapter(nn.Module):
     networks, so with the GNN frozen (fine-tuning) a new way of saying a relation ("above" for
     behind) has nowhere to be learnt. The adapter is that place: a fine-tuning recipe adds it to a
     parent that has none (``[model] relation_adapter = H``), and the model starts out computing
-    exactly the parent's function (docs/training.md, "Relation adapter").
+    exactly the parent's function (docs/model.md, "Parts fine-tuning adds").
 
     Shapes:
         relation_emb (B, N, Dw) -> (B, N, Dw).
@@ -327,8 +335,7 @@ class RelationAdapter(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)
+        zero_linear(self.net[-1])
 
     def forward(self, relation_emb: Tensor) -> Tensor:
         return relation_emb + self.net(relation_emb)
@@ -382,8 +389,7 @@ class Grounding(nn.Module):
     def reset_parameters(self) -> None:
         nn.init.constant_(self.logit_scale, self.scale_init)
         if self.position is not None:
-            nn.init.zeros_(self.position.weight)
-            nn.init.zeros_(self.position.bias)
+            zero_linear(self.position)
 
     def forward(
         self, phrases: Tensor, obj_feat: Tensor, obj_mask: Tensor, obj_geom: Tensor | None = None
@@ -774,7 +780,9 @@ class ParagonModel(nn.Module):
         else:
             t = sentence_triplets(words, token_mask, self.config.num_slots)
         phrases = torch.cat([t.subject_emb[:, None], t.object_emb], dim=1)  # (B, 1 + N, Dw)
-        geom = torch.cat([batch["obj_pos"], batch["obj_box"]], dim=-1)  # (B, O, 6)
+        geom = None  # (B, O, 6) the objects' positions and boxes, read only by grounding's position term
+        if self.config.grounding_position:
+            geom = torch.cat([batch["obj_pos"], batch["obj_box"]], dim=-1)
         logits, belief = self.grounding(phrases, self.object_features(batch), obj_mask, geom)  # (B, 1 + N, O)
         relations = t.relation_emb if self.relation_adapter is None else self.relation_adapter(t.relation_emb)
         relation_logits = None if self.relation_head is None else self.relation_head(relations)  # (B, N, C + 1)
