@@ -41,6 +41,7 @@ import os
 import random
 import time
 import tomllib
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -141,6 +142,10 @@ class TrainConfig:
             e.g. ``["gnn", "crop_cnn"]`` to fine-tune only how instructions are read.
         unfreeze: sub-modules of frozen parts that the run trains all the same, by their dotted
             name, e.g. ``["gnn.edge_fwd", "gnn.edge_rev"]``: the GNN's reading of relations.
+        ema: decay of an exponential moving average of the trained weights (0 = off). With it on,
+            validation, ``best.pt`` and every checkpoint's ``model_state`` are the average (what is
+            evaluated); the raw weights travel as ``train_state`` so that ``resume`` continues them.
+            The particle loss is noisy: the average is what annealing the learning rate buys, all along.
     """
 
     max_steps: int = 2000
@@ -163,6 +168,7 @@ class TrainConfig:
     num_threads: int = 0
     freeze: tuple[str, ...] = ()
     unfreeze: tuple[str, ...] = ()
+    ema: float = 0.0
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.freeze) - set(MODEL_PARTS))
@@ -186,6 +192,8 @@ class TrainConfig:
             raise ValueError("train.lr > 0, train.weight_decay >= 0 and train.grad_clip >= 0")
         if self.schedule not in ("constant", "cosine"):
             raise ValueError(f"train.schedule={self.schedule!r}: expected 'constant' or 'cosine'")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"train.ema={self.ema}: expected a decay in [0, 1) (0 = no weight average)")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
             raise ValueError(f"train.min_lr_ratio={self.min_lr_ratio}: expected a fraction in [0, 1]")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
@@ -488,6 +496,50 @@ def freeze_parts(model: torch.nn.Module, freeze: Sequence[str], unfreeze: Sequen
             raise ValueError(f"train.unfreeze: the model has no sub-module {name!r}") from None
 
 
+class WeightAverage:
+    """An exponential moving average of a model's trained parameters (``train.ema``).
+
+    The decay ramps up as ``(1 + step) / (10 + step)`` until it reaches ``decay``, so that the
+    first steps are not pinned to the starting weights. Frozen parameters never change and are
+    not copied.
+    """
+
+    def __init__(self, model: torch.nn.Module, decay: float) -> None:
+        self.decay = decay
+        self.params = {name: p for name, p in model.named_parameters() if p.requires_grad}
+        self.average = {name: p.detach().clone() for name, p in self.params.items()}
+
+    @torch.no_grad()
+    def update(self, step: int) -> None:
+        """Fold in the weights after optimiser step ``step`` (0-based)."""
+        weight = 1.0 - min(self.decay, (1 + step) / (10 + step))
+        for name, p in self.params.items():
+            self.average[name].lerp_(p.detach(), weight)
+
+    def load(self, state: Mapping[str, torch.Tensor]) -> None:
+        """Take the average from a checkpoint's ``model_state`` (a resumed run)."""
+        for name, value in self.average.items():
+            value.copy_(state[name])
+
+    def state_dict(self, model: torch.nn.Module) -> dict[str, torch.Tensor]:
+        """``model``'s state dict with the averaged parameters in place of the trained ones."""
+        return {**model.state_dict(), **{name: value.clone() for name, value in self.average.items()}}
+
+    @contextmanager
+    def swapped(self):
+        """The average inside the model for the ``with`` body; the trained weights after it."""
+        trained = {name: p.detach().clone() for name, p in self.params.items()}
+        with torch.no_grad():
+            for name, p in self.params.items():
+                p.copy_(self.average[name])
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for name, p in self.params.items():
+                    p.copy_(trained[name])
+
+
 def seed_for(*parts: int) -> int:
     """A 63-bit seed derived from integers (run seed, step ...), stable across platforms."""
     return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(2, np.uint64)[0] >> 1)
@@ -707,9 +759,12 @@ def _train(
     trained = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(trained, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
     start_step, best_val, bad_evals = 0, math.inf, 0
+    average = WeightAverage(model, cfg.ema) if cfg.ema else None
     if existing and resume:
         state = _torch_load(existing[-1], device)
-        model.load_state_dict(state["model_state"])
+        model.load_state_dict(state.get("train_state", state["model_state"]))
+        if average is not None:
+            average.load(state["model_state"])
         optimizer.load_state_dict(state["optimizer_state"])
         _set_rng_state(state["rng"])
         start_step = int(state["step"])
@@ -749,7 +804,8 @@ def _train(
             "format": CHECKPOINT_FORMAT,
             **meta,
             "step": step,
-            "model_state": model.state_dict(),
+            "model_state": average.state_dict(model) if average else model.state_dict(),
+            **({"train_state": model.state_dict()} if average else {}),
             "optimizer_state": optimizer.state_dict(),
             "rng": _rng_state(),
             "train_loss": train_loss,
@@ -802,6 +858,8 @@ def _train(
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
+            if average is not None:
+                average.update(step)
             step += 1
             for name, value in parts.items():
                 window[name] = window.get(name, 0.0) + float(dist.mean(value))
@@ -825,7 +883,8 @@ def _train(
 
             val_loss, best = None, False
             if val_examples and cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.max_steps):
-                val_loss = validation_loss(model, val_examples, config, cfg.batch_size, device, cfg.seed)
+                with average.swapped() if average else nullcontext():
+                    val_loss = validation_loss(model, val_examples, config, cfg.batch_size, device, cfg.seed)
                 if dist.main:
                     log.add(step, "val", val_loss, {"loss": val_loss}, lr, None, time.perf_counter() - run_start)
                 if val_loss < best_val:

@@ -12,6 +12,7 @@ from finetune import recipes
 from paragon.training import (
     Recipe,
     TrainConfig,
+    WeightAverage,
     batch_indices,
     load_checkpoint,
     load_recipe,
@@ -132,8 +133,9 @@ class Interrupt(Exception):
     pass
 
 
-def test_an_interrupted_run_resumes_to_the_same_weights(ws: Workspace, clip: Path) -> None:
-    recipe = tiny_recipe(clip, name="tinycrash", max_steps=5, checkpoint_every=3, warmup_steps=2)
+@pytest.mark.parametrize("ema", [0.0, 0.5])
+def test_an_interrupted_run_resumes_to_the_same_weights(ws: Workspace, clip: Path, ema: float) -> None:
+    recipe = tiny_recipe(clip, name=f"tinycrash{ema}", max_steps=5, checkpoint_every=3, warmup_steps=2, ema=ema)
 
     def crash(step: int, parts: dict[str, float]) -> None:
         if step == 4:  # after the step-3 checkpoint, before step 4's
@@ -143,10 +145,42 @@ def test_an_interrupted_run_resumes_to_the_same_weights(ws: Workspace, clip: Pat
         train(ws, recipe, progress=False, on_log=crash)
     resumed = train(ws, recipe, resume=True, progress=False)
     assert (resumed.start_step, resumed.step) == (3, 5)
-    straight = train(ws, recipe, run_name="tinycrash-straight", progress=False)
-    a = load_checkpoint(resumed.checkpoint).model.state_dict()
-    b = load_checkpoint(straight.checkpoint).model.state_dict()
-    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    straight = train(ws, recipe, run_name=f"tinycrash{ema}-straight", progress=False)
+    for state in ("model_state", "train_state") if ema else ("model_state",):
+        a = torch.load(resumed.checkpoint, weights_only=False)[state]
+        b = torch.load(straight.checkpoint, weights_only=False)[state]
+        assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a), state
+
+
+def test_the_weight_average_follows_its_decay_and_leaves_frozen_weights_out() -> None:
+    model = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Linear(2, 1))
+    model[1].requires_grad_(False)
+    average = WeightAverage(model, decay=0.5)
+    assert set(average.average) == {"0.weight", "0.bias"}
+    start = model[0].weight.detach().clone()
+    with torch.no_grad():
+        model[0].weight.add_(1.0)
+    average.update(step=0)  # ramp: decay min(0.5, 1/10) = 0.1, so 90% of the new weights
+    assert torch.allclose(average.average["0.weight"], start + 0.9)
+    average.update(step=100)  # decay 0.5 from here on
+    assert torch.allclose(average.average["0.weight"], start + 0.95)
+    with average.swapped():
+        assert torch.allclose(model[0].weight, start + 0.95)
+    assert torch.allclose(model[0].weight, start + 1.0)
+    state = average.state_dict(model)
+    assert torch.allclose(state["0.weight"], start + 0.95) and torch.equal(state["1.weight"], model[1].weight)
+
+
+def test_a_run_with_a_weight_average_saves_it_beside_the_unchanged_trained_weights(ws: Workspace, clip: Path) -> None:
+    recipe = tiny_recipe(clip, name="tinyema", max_steps=4, ema=0.5)
+    state = torch.load(train(ws, recipe, progress=False).checkpoint, weights_only=False)
+    average, trained = state["model_state"], state["train_state"]
+    assert average.keys() == trained.keys()
+    assert any(not torch.equal(average[k], trained[k]) for k in average)
+    plain = torch.load(train(ws, tiny_recipe(clip, name="tinyema0", max_steps=4)).checkpoint, weights_only=False)
+    assert all(torch.allclose(plain["model_state"][k], trained[k], atol=1e-6) for k in trained)
+    with pytest.raises(ValueError, match="train.ema"):
+        TrainConfig(ema=1.0)
 
 
 def test_a_time_budget_stops_with_a_checkpoint_and_resume_continues(ws: Workspace, clip: Path) -> None:
