@@ -145,7 +145,8 @@ class TrainConfig:
         ema: decay of an exponential moving average of the trained weights (0 = off). With it on,
             validation, ``best.pt`` and every checkpoint's ``model_state`` are the average (what is
             evaluated); the raw weights travel as ``train_state`` so that ``resume`` continues them.
-            The particle loss is noisy: the average is what annealing the learning rate buys, all along.
+            It is for noisy runs at a constant or high learning rate; on the human fine-tune with the
+            cosine decay it changed nothing (docs/report.md).
     """
 
     max_steps: int = 2000
@@ -523,7 +524,7 @@ class WeightAverage:
 
     def state_dict(self, model: torch.nn.Module) -> dict[str, torch.Tensor]:
         """``model``'s state dict with the averaged parameters in place of the trained ones."""
-        return {**model.state_dict(), **{name: value.clone() for name, value in self.average.items()}}
+        return {**model.state_dict(), **self.average}
 
     @contextmanager
     def swapped(self):
