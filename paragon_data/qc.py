@@ -201,9 +201,12 @@ def _list(values: list[str] | tuple[str, ...]) -> str:
 
 
 def _words_table(con: duckdb.DuckDBPyConnection, name: str, rows: list[tuple], columns: str) -> None:
+    """The temporary table ``name`` (``columns``) holding ``rows``, in one statement: each column
+    goes in as one list parameter (``executemany`` costs a statement per row)."""
     con.execute(f"CREATE OR REPLACE TEMP TABLE {name} ({columns})")
     if rows:
-        con.executemany(f"INSERT INTO {name} VALUES ({', '.join('?' for _ in rows[0])})", rows)
+        lists = [list(column) for column in zip(*rows)]
+        con.execute(f"INSERT INTO {name} SELECT {', '.join('unnest(?)' for _ in lists)}", lists)
 
 
 # Model execution check: (workspace, checkpoint, answers [(answer_id, task_id, text)]) -> {answer_id: success}
@@ -312,6 +315,35 @@ def _prepare(con: duckdb.DuckDBPyConnection, config: QCConfig, examples: list, t
     _words_table(con, "qc_unseen", [(w.lower(),) for w in config.unseen_words], "word VARCHAR")
 
 
+def _shared(a: str, b: str) -> str:
+    """SQL: how many words of the list ``a`` are in the list ``b`` (both without repeats).
+
+    A filter with ``list_contains`` is about three times faster than ``len(list_intersect(a, b))``
+    on word lists this short.
+    """
+    return f"len(list_filter({a}, lambda w: list_contains({b}, w)))"
+
+
+def _first_other(name: str, group: tuple[str, ...], attr: str) -> str:
+    """SQL CTEs ``name_1`` and ``name_2`` over ``k``: for each ``group``, its earliest answer ``f1``
+    with its ``attr`` ``a1``, and its earliest answer ``f2`` whose attr is not ``a1``.
+
+    The first earlier answer whose attr differs from an answer's is then ``f1`` when its attr is
+    not ``a1``, else ``f2``: hash aggregates instead of a running window, so no sort of the
+    answers. NULL attrs take no part.
+    """
+    keys = ", ".join(group)
+    on = " AND ".join(f"s.{g} = o.{g}" for g in group)
+    return f"""{name}_sub AS (
+                   SELECT {keys}, {attr}, min(aid) AS first FROM k WHERE {attr} IS NOT NULL GROUP BY ALL
+               ), {name}_1 AS (
+                   SELECT {keys}, arg_min({attr}, first) AS a1, min(first) AS f1 FROM {name}_sub GROUP BY ALL
+               ), {name}_2 AS (
+                   SELECT {", ".join("s." + g for g in group)}, min(s.first) AS f2
+                   FROM {name}_sub s JOIN {name}_1 o ON {on} WHERE s.{attr} <> o.a1 GROUP BY ALL
+               )"""
+
+
 def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     """``qc_eval``: one row per answer with what every rule needs and whether it fails.
 
@@ -326,18 +358,24 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                       ORDER BY coalesce(s.submit_time, TIMESTAMP '1970-01-01'), an.answer_id) AS INTEGER) AS aid
            FROM answers an LEFT JOIN assignments s USING (assignment_id)"""
     )
+    # Everything read from the text is worked out here, once: the later tables carry no text.
+    placeholder = _list(["{}", "n/a", "na", "none", "null", "nil", "-", "."])
     con.execute(
-        """CREATE TEMP TABLE qc_base AS
+        f"""CREATE TEMP TABLE qc_base AS
            WITH n AS (
-               SELECT an.*, trim(regexp_replace(lower(coalesce(an.text, '')), '[^\\p{L}\\p{N}]+', ' ', 'g')) AS norm
-               FROM answers an
+               SELECT *, length(regexp_replace(text, '[^A-Za-z]', '', 'g')) AS n_ascii_letters,
+                      trim(regexp_replace(lower(text), '[^\\p{{L}}\\p{{N}}]+', ' ', 'g')) AS norm
+               FROM (SELECT * REPLACE (coalesce(text, '') AS text) FROM answers)
            )
            SELECT q.aid, n.answer_id, n.assignment_id, n.position, n.task_id, n.batch_id, n.worker_id, n.gold,
-                  n.source, coalesce(n.text, '') AS text, n.norm,
+                  n.source, n.norm = '' AS blank, hash(n.norm) AS norm_h,
+                  n.norm = '' OR list_contains({placeholder}, lower(trim(n.text))) AS placeholder,
                   CASE WHEN n.norm = '' THEN [] ELSE string_split(n.norm, ' ') END AS tokens,
                   coalesce(n.seconds, s.work_time_seconds / nullif(s.n_pairs, 0)) AS seconds,
-                  n.seconds IS NULL AS seconds_estimated,
-                  length(regexp_replace(coalesce(n.text, ''), '[^A-Za-z]', '', 'g')) AS n_ascii_letters,
+                  n.seconds IS NULL AS seconds_estimated, n.n_ascii_letters,
+                  -- letters: an ASCII text needs no Unicode regex (its letters are all a-z)
+                  CASE WHEN strlen(n.text) = length(n.text) THEN n.n_ascii_letters
+                       ELSE length(regexp_replace(n.text, '[^\\p{{L}}]', '', 'g')) END AS n_letters,
                   o.kind, o.colour, t.relation_1 AS relation,
                   hash(coalesce(o.kind, ''), coalesce(o.colour, ''), coalesce(t.signature, n.task_id)) AS sig_h
            FROM n JOIN qc_order q USING (answer_id)
@@ -357,7 +395,8 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
            GROUP BY 1"""
     )
     # The target named exactly, or (terms and words of 4+ letters) with one typo ("mugg", "caan"):
-    # the edit distance runs only for the few answers that name no term exactly.
+    # the edit distance runs only for the answers that name no term exactly, once per distinct
+    # (word, target), not once per answer.
     con.execute(
         """CREATE TEMP TABLE qc_named AS
            SELECT DISTINCT k.aid FROM qc_tokens k JOIN qc_base b USING (aid)
@@ -365,11 +404,17 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     )
     con.execute(
         """INSERT INTO qc_named
-           SELECT DISTINCT k.aid
-           FROM (SELECT aid, kind, colour FROM qc_base WHERE aid NOT IN (SELECT aid FROM qc_named)) b
-           JOIN qc_tokens k USING (aid)
-           JOIN qc_terms t ON t.kind = b.kind AND t.colour = b.colour AND length(t.term) >= 4
-           WHERE length(k.token) >= 4 AND damerau_levenshtein(k.token, t.term) <= 1"""
+           WITH c AS (
+               SELECT k.aid, k.token, b.kind, b.colour
+               FROM (SELECT aid, kind, colour FROM qc_base WHERE aid NOT IN (SELECT aid FROM qc_named)) b
+               JOIN qc_tokens k USING (aid) WHERE length(k.token) >= 4
+           ), typo AS (
+               SELECT DISTINCT w.token, w.kind, w.colour
+               FROM (SELECT DISTINCT token, kind, colour FROM c) w
+               JOIN qc_terms t ON t.kind = w.kind AND t.colour = w.colour AND length(t.term) >= 4
+               WHERE damerau_levenshtein(w.token, t.term) <= 1
+           )
+           SELECT DISTINCT c.aid FROM c JOIN typo USING (token, kind, colour)"""
     )
     # Gold units: every group of the relation must be matched by a word of the answer; words of
     # 4+ letters may carry one typo ("nest to", "rigth"). The edit distance runs once per distinct
@@ -396,23 +441,19 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     # Duplicates: an earlier answer with the same text for a task it cannot also describe
     # (another target or relations), or by another worker for the same task.
     con.execute(
-        """CREATE TEMP TABLE qc_dup AS
+        f"""CREATE TEMP TABLE qc_dup AS
            WITH k AS (
-               SELECT aid, hash(norm) AS norm_h, sig_h, hash(task_id) AS task_h,
+               SELECT aid, norm_h, sig_h, hash(task_id) AS task_h,
                       CASE WHEN worker_id IS NOT NULL THEN hash(worker_id) END AS worker_h
-               FROM qc_base WHERE norm <> ''
-           ), w AS (
-               SELECT aid, sig_h, worker_h,
-                      min(sig_h) OVER w_text AS min_sig, max(sig_h) OVER w_text AS max_sig,
-                      min(worker_h) OVER w_task AS min_worker, max(worker_h) OVER w_task AS max_worker
-               FROM k
-               WINDOW w_text AS (PARTITION BY norm_h ORDER BY aid ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING),
-                      w_task AS (PARTITION BY norm_h, task_h ORDER BY aid
-                                 ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING)
-           )
-           SELECT aid, coalesce(min_sig <> sig_h OR max_sig <> sig_h, false) AS dup_other_task,
-                  coalesce(min_worker <> worker_h OR max_worker <> worker_h, false) AS dup_other_worker
-           FROM w"""
+               FROM qc_base WHERE NOT blank
+           ), {_first_other("text", ("norm_h",), "sig_h")}, {_first_other("task", ("norm_h", "task_h"), "worker_h")}
+           SELECT k.aid,
+                  coalesce(CASE WHEN k.sig_h <> text_1.a1 THEN text_1.f1 ELSE text_2.f2 END < k.aid, false)
+                      AS dup_other_task,
+                  coalesce(CASE WHEN k.worker_h <> task_1.a1 THEN task_1.f1 ELSE task_2.f2 END < k.aid
+                           AND k.worker_h IS NOT NULL, false) AS dup_other_worker
+           FROM k JOIN text_1 USING (norm_h) LEFT JOIN text_2 USING (norm_h)
+           LEFT JOIN task_1 USING (norm_h, task_h) LEFT JOIN task_2 USING (norm_h, task_h)"""
     )
     # Near-duplicates: word-set Jaccard with earlier answers by other workers for the same task.
     # Sets whose sizes differ by more than the threshold allows cannot reach it (J <= min/max):
@@ -421,43 +462,44 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     con.execute(
         """CREATE TEMP TABLE qc_words AS
            SELECT *, len(words) AS n FROM (
-               SELECT aid, answer_id, worker_id, batch_id, hash(task_id) AS task_h, hash(norm) AS norm_h,
-                      list_distinct(tokens) AS words
-               FROM qc_base WHERE norm <> '')"""
+               SELECT aid, CASE WHEN worker_id IS NOT NULL THEN hash(worker_id) END AS worker_h, batch_id,
+                      hash(task_id) AS task_h, norm_h,
+                      -- the first of each word (list_distinct is several times slower)
+                      list_filter(tokens, lambda t, i: list_position(tokens, t) = i) AS words
+               FROM qc_base WHERE NOT blank)"""
     )
     con.execute(
         f"""CREATE TEMP TABLE qc_near AS
            WITH c AS (
-               SELECT x.aid, y.answer_id AS other, len(list_intersect(x.words, y.words)) AS i,
-                      len(x.words) AS na, len(y.words) AS nb
+               SELECT x.aid, y.aid AS other, {_shared("x.words", "y.words")} AS i, x.n AS na, y.n AS nb
                FROM qc_words x JOIN qc_words y
-                 ON x.task_h = y.task_h AND y.aid < x.aid AND x.worker_id IS DISTINCT FROM y.worker_id
+                 ON x.task_h = y.task_h AND y.aid < x.aid AND x.worker_h IS DISTINCT FROM y.worker_h
                 AND x.norm_h <> y.norm_h AND least(x.n, y.n) >= {near} * greatest(x.n, y.n)
+           ), best AS (
+               -- the most similar earlier answer; of equals, the earliest
+               SELECT aid, arg_max(other, [i / (na + nb - i), -other]) AS other, max(i / (na + nb - i)) AS near_score
+               FROM c WHERE i > 0 GROUP BY 1
            )
-           SELECT aid, arg_max(other, i / (na + nb - i)) AS near_of, max(i / (na + nb - i)) AS near_score
-           FROM c WHERE i > 0 GROUP BY 1"""
+           SELECT best.aid, b.answer_id AS near_of, best.near_score
+           FROM best JOIN qc_base b ON b.aid = best.other"""
     )
     # Copies of a batch's examples: the same Jaccard against each example's word set.
     con.execute(
         f"""CREATE TEMP TABLE qc_example AS
            WITH e AS (SELECT batch_id, example, list(DISTINCT token) AS words FROM qc_example_words GROUP BY 1, 2),
            c AS (
-               SELECT w.aid, len(list_intersect(w.words, e.words)) AS i, w.n AS na, len(e.words) AS ne
+               SELECT w.aid, {_shared("w.words", "e.words")} AS i, w.n AS na, len(e.words) AS ne
                FROM qc_words w JOIN e USING (batch_id)
                WHERE least(w.n, len(e.words)) >= {copy} * greatest(w.n, len(e.words))
            )
            SELECT aid, max(i / (na + ne - i)) AS example_score FROM c GROUP BY 1"""
     )
-    placeholder = _list(["{}", "n/a", "na", "none", "null", "nil", "-", "."])
     con.execute(
         f"""CREATE TEMP TABLE qc_eval AS
         WITH b AS (
-            SELECT b.* EXCLUDE (sig_h, tokens), len(b.tokens) AS n_words, coalesce(t.n_common, 0) AS n_common,
+            SELECT b.* EXCLUDE (sig_h, norm_h, tokens), len(b.tokens) AS n_words, coalesce(t.n_common, 0) AS n_common,
                    coalesce(u.unseen, []) AS unseen, n.aid IS NOT NULL AS names_target,
                    coalesce(r.relation_ok, false) AS relation_ok,
-                   -- letters: an ASCII text needs no Unicode regex (its letters are all a-z)
-                   CASE WHEN strlen(b.text) = length(b.text) THEN b.n_ascii_letters
-                        ELSE length(regexp_replace(b.text, '[^\\p{{L}}]', '', 'g')) END AS n_letters,
                    coalesce(d.dup_other_task, false) AS dup_other_task,
                    coalesce(d.dup_other_worker, false) AS dup_other_worker,
                    x.near_of, x.near_score, e.example_score
@@ -467,19 +509,19 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
             LEFT JOIN qc_example e USING (aid)
         )
         SELECT b.*,
-               norm = '' OR lower(trim(text)) IN (SELECT unnest({placeholder})) AS f_empty,
-               norm <> '' AND n_words < {config.min_words} AS f_too_short,
+               placeholder AS f_empty,
+               NOT blank AND n_words < {config.min_words} AS f_too_short,
                n_words > {config.max_words} AS f_too_long,
-               norm <> '' AND (n_letters = 0
+               NOT blank AND (n_letters = 0
                    OR n_ascii_letters < {config.min_ascii_letter_share} * n_letters
                    OR n_common < {config.min_common_word_share} * n_words) AS f_not_english,
-               norm <> '' AND NOT names_target AS f_missing_target,
+               NOT blank AND NOT names_target AS f_missing_target,
                len(unseen) > 0 AS f_mentions_unseen,
                n_words >= {config.duplicate_min_words} AND (
                    dup_other_task OR (n_words >= {config.duplicate_same_task_min_words} AND dup_other_worker))
                    AS f_duplicate,
                seconds IS NOT NULL AND seconds < {config.min_seconds_per_pair} AS f_too_fast,
-               gold AND norm <> '' AND NOT (names_target AND relation_ok) AS f_failed_gold
+               gold AND NOT blank AND NOT (names_target AND relation_ok) AS f_failed_gold
         FROM b"""
     )
 
@@ -573,13 +615,21 @@ def _workers(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int) -> N
     )
 
 
+def _ordered_string_agg(value: str, order: str, sep: str, where: str = "true") -> str:
+    """SQL aggregate: ``string_agg(value, sep ORDER BY order)`` over the rows where ``where`` holds
+    (NULL when there are none), as a sorted list of structs: DuckDB's ordered aggregate sorts
+    every group apart and is about twice as slow here."""
+    pairs = f"list({{'k': {order}, 'v': {value}}}) FILTER (WHERE {where} AND {value} IS NOT NULL)"
+    return f"nullif(array_to_string(list_transform(list_sort({pairs}), lambda x: x.v), '{sep}'), '')"
+
+
 def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: datetime) -> dict[str, int]:
     con.execute("DELETE FROM qc_answer_decisions")
     con.execute(
         f"""INSERT INTO qc_answer_decisions
         WITH f AS (
             SELECT answer_id, bool_or(action = 'reject') AS rejected, bool_or(action = 'review') AS reviewed,
-                   string_agg(reason, '; ' ORDER BY action, rule) AS reasons
+                   {_ordered_string_agg("reason", "action || ' ' || rule", "; ")} AS reasons
             FROM qc_flags GROUP BY 1
         )
         SELECT a.answer_id, a.assignment_id, {run_id},
@@ -596,8 +646,8 @@ def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: 
             SELECT d.assignment_id, count(*) AS n_answers,
                    count(*) FILTER (WHERE d.decision = 'reject') AS n_rejected,
                    count(*) FILTER (WHERE d.decision = 'review') AS n_review,
-                   string_agg(CASE WHEN d.decision <> 'approve' THEN 'pair ' || a.position || ': ' || d.reasons END,
-                              ' | ' ORDER BY a.position) AS reasons
+                   {_ordered_string_agg("'pair ' || a.position || ': ' || d.reasons", "a.position", " | ",
+                                        "d.decision <> 'approve'")} AS reasons
             FROM qc_answer_decisions d JOIN answers a USING (answer_id)
             GROUP BY 1
         ), q AS (
