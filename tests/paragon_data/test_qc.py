@@ -120,7 +120,8 @@ def test_duplicate_and_near_duplicate(ws, tmp_path) -> None:
         name="r2.csv",
     )
     run_qc(ws, QCConfig())
-    assert "near_duplicate" in flags_of(ws)["N4-1"]
+    # N1 and N2 have the same words, so N4 is as near to each: the flag names the earlier one.
+    assert "of answer N1-1 by another worker" in flags_of(ws)["N4-1"]["near_duplicate"]
 
 
 def test_target_terms_use_the_catalog() -> None:
