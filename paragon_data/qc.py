@@ -325,8 +325,8 @@ def _shared(a: str, b: str) -> str:
 
 
 def _first_other(name: str, group: tuple[str, ...], attr: str) -> str:
-    """SQL CTEs ``name_1`` and ``name_2`` over ``k``: for each ``group``, its earliest answer ``f1``
-    with its ``attr`` ``a1``, and its earliest answer ``f2`` whose attr is not ``a1``.
+    """SQL CTEs over ``k`` (``name_sub`` is a step): ``name_1`` holds each ``group``'s earliest
+    answer ``f1`` and its ``attr`` ``a1``, ``name_2`` its earliest answer ``f2`` whose attr is not ``a1``.
 
     The first earlier answer whose attr differs from an answer's is then ``f1`` when its attr is
     not ``a1``, else ``f2``: hash aggregates instead of a running window, so no sort of the
@@ -348,8 +348,9 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     """``qc_eval``: one row per answer with what every rule needs and whether it fails.
 
     Built from narrow temporary tables keyed by ``aid``, the answer's place in "earlier" order
-    (SubmitTime, then answer id): windows and joins run on integers, and only the last statement
-    touches the wide rows. Equal texts, tasks and signatures are compared by their 64-bit hashes.
+    (SubmitTime, then answer id): ``qc_base`` reads each text once (normal form, words, letter
+    counts), the later tables carry integers, hashes and word lists only, and joins run on
+    ``aid``. Equal texts, tasks, workers and signatures are compared by their 64-bit hashes.
     """
     # "Earlier" order on a narrow projection: sorting the wide rows would move every text.
     con.execute(
@@ -369,7 +370,7 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
            )
            SELECT q.aid, n.answer_id, n.assignment_id, n.position, n.task_id, n.batch_id, n.worker_id, n.gold,
                   n.source, n.norm = '' AS blank, hash(n.norm) AS norm_h,
-                  n.norm = '' OR list_contains({placeholder}, lower(trim(n.text))) AS placeholder,
+                  n.norm = '' OR list_contains({placeholder}, lower(trim(n.text))) AS no_text,
                   CASE WHEN n.norm = '' THEN [] ELSE string_split(n.norm, ' ') END AS tokens,
                   coalesce(n.seconds, s.work_time_seconds / nullif(s.n_pairs, 0)) AS seconds,
                   n.seconds IS NULL AS seconds_estimated, n.n_ascii_letters,
@@ -509,7 +510,7 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
             LEFT JOIN qc_example e USING (aid)
         )
         SELECT b.*,
-               placeholder AS f_empty,
+               no_text AS f_empty,
                NOT blank AND n_words < {config.min_words} AS f_too_short,
                n_words > {config.max_words} AS f_too_long,
                NOT blank AND (n_letters = 0
@@ -646,8 +647,11 @@ def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: 
             SELECT d.assignment_id, count(*) AS n_answers,
                    count(*) FILTER (WHERE d.decision = 'reject') AS n_rejected,
                    count(*) FILTER (WHERE d.decision = 'review') AS n_review,
-                   {_ordered_string_agg("'pair ' || a.position || ': ' || d.reasons", "a.position", " | ",
-                                        "d.decision <> 'approve'")} AS reasons
+                   {
+            _ordered_string_agg(
+                "'pair ' || a.position || ': ' || d.reasons", "a.position", " | ", "d.decision <> 'approve'"
+            )
+        } AS reasons
             FROM qc_answer_decisions d JOIN answers a USING (answer_id)
             GROUP BY 1
         ), q AS (
