@@ -369,7 +369,8 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                FROM (SELECT * REPLACE (coalesce(text, '') AS text) FROM answers)
            )
            SELECT q.aid, n.answer_id, n.assignment_id, n.position, n.task_id, n.batch_id, n.worker_id, n.gold,
-                  n.source, n.norm = '' AS blank, hash(n.norm) AS norm_h,
+                  n.source, n.norm = '' AS blank, hash(n.norm) AS norm_h, hash(n.task_id) AS task_h,
+                  CASE WHEN n.worker_id IS NOT NULL THEN hash(n.worker_id) END AS worker_h,
                   n.norm = '' OR list_contains({placeholder}, lower(trim(n.text))) AS no_text,
                   CASE WHEN n.norm = '' THEN [] ELSE string_split(n.norm, ' ') END AS tokens,
                   coalesce(n.seconds, s.work_time_seconds / nullif(s.n_pairs, 0)) AS seconds,
@@ -444,9 +445,7 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     con.execute(
         f"""CREATE TEMP TABLE qc_dup AS
            WITH k AS (
-               SELECT aid, norm_h, sig_h, hash(task_id) AS task_h,
-                      CASE WHEN worker_id IS NOT NULL THEN hash(worker_id) END AS worker_h
-               FROM qc_base WHERE NOT blank
+               SELECT aid, norm_h, sig_h, task_h, worker_h FROM qc_base WHERE NOT blank
            ), {_first_other("text", ("norm_h",), "sig_h")}, {_first_other("task", ("norm_h", "task_h"), "worker_h")}
            SELECT k.aid,
                   coalesce(CASE WHEN k.sig_h <> text_1.a1 THEN text_1.f1 ELSE text_2.f2 END < k.aid, false)
@@ -463,8 +462,7 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     con.execute(
         """CREATE TEMP TABLE qc_words AS
            SELECT *, len(words) AS n FROM (
-               SELECT aid, CASE WHEN worker_id IS NOT NULL THEN hash(worker_id) END AS worker_h, batch_id,
-                      hash(task_id) AS task_h, norm_h,
+               SELECT aid, worker_h, batch_id, task_h, norm_h,
                       -- the first of each word (list_distinct is several times slower)
                       list_filter(tokens, lambda t, i: list_position(tokens, t) = i) AS words
                FROM qc_base WHERE NOT blank)"""
@@ -498,7 +496,8 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     con.execute(
         f"""CREATE TEMP TABLE qc_eval AS
         WITH b AS (
-            SELECT b.* EXCLUDE (sig_h, norm_h, tokens), len(b.tokens) AS n_words, coalesce(t.n_common, 0) AS n_common,
+            SELECT b.* EXCLUDE (sig_h, norm_h, task_h, worker_h, tokens), len(b.tokens) AS n_words,
+                   coalesce(t.n_common, 0) AS n_common,
                    coalesce(u.unseen, []) AS unseen, n.aid IS NOT NULL AS names_target,
                    coalesce(r.relation_ok, false) AS relation_ok,
                    coalesce(d.dup_other_task, false) AS dup_other_task,
@@ -641,17 +640,16 @@ def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: 
         FROM answers a LEFT JOIN f USING (answer_id) LEFT JOIN qc_workers w USING (worker_id)"""
     )
     con.execute("DELETE FROM qc_decisions")
+    pair_reasons = _ordered_string_agg(
+        "'pair ' || a.position || ': ' || d.reasons", "a.position", " | ", "d.decision <> 'approve'"
+    )
     con.execute(
         f"""INSERT INTO qc_decisions
         WITH d AS (
             SELECT d.assignment_id, count(*) AS n_answers,
                    count(*) FILTER (WHERE d.decision = 'reject') AS n_rejected,
                    count(*) FILTER (WHERE d.decision = 'review') AS n_review,
-                   {
-            _ordered_string_agg(
-                "'pair ' || a.position || ': ' || d.reasons", "a.position", " | ", "d.decision <> 'approve'"
-            )
-        } AS reasons
+                   {pair_reasons} AS reasons
             FROM qc_answer_decisions d JOIN answers a USING (answer_id)
             GROUP BY 1
         ), q AS (
