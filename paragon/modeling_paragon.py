@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from paragon.configuration_paragon import ParagonConfig
 from paragon.encoders import CropCNN
-from paragon.parsing import NUM_EDGE_TYPES, POS_TAGS
+from paragon.parsing import NUM_EDGE_TYPES, NUM_TREE_PATHS, POS_TAGS, path_steps
 from paragon_data.relations import COLLISION_CLEARANCE, RELATIONS
 
 
@@ -207,13 +207,58 @@ class AttentionWeights(nn.Module):
         self.heads = heads
         self.q, self.k = nn.Linear(dim, dim), nn.Linear(dim, dim)
 
-    def forward(self, queries: Tensor, keys: Tensor, token_mask: Tensor) -> Tensor:
+    def forward(self, queries: Tensor, keys: Tensor, token_mask: Tensor, bias: Tensor | None = None) -> Tensor:
+        """``bias`` (B, H, N, L), when given, is added to the logits."""
         B, N, S = queries.shape
         L, H = keys.shape[1], self.heads
         q = self.q(queries).reshape(B, N, H, S // H)
         k = self.k(keys).reshape(B, L, H, S // H)
         logits = torch.einsum("bnhd,blhd->bhnl", q, k) * (S // H) ** -0.5  # (B, H, N, L)
+        if bias is not None:
+            logits = logits + bias
         return masked_softmax(logits, token_mask[:, None, None, :]).mean(dim=1)  # (B, N, L)
+
+
+BINDING_PRIOR = 2.0  # logits: the binding table's start on a relation word's likely paths
+
+
+class RelationBinding(nn.Module):
+    r"""Where each slot's relation words lie in the tree, seen from the slot's object words.
+
+    .. math::
+        \beta_{h,n,m} = \textstyle\sum_l a^n_{\text{obj},l}\; E_h[\tau_{l,m}]
+
+    with :math:`\tau_{l,m}` the id of the tree path from token l to token m (``paragon.parsing``:
+    u steps up to their lowest common ancestor, d steps down) and :math:`E` a learnt table (one
+    value per head). It starts at ``BINDING_PRIOR`` on the paths that climb one to three steps and
+    descend at most one (a relation word above its noun, "left" in "left of the mug", or beside
+    such an ancestor, "left" in "the left side of the box") and at 0 elsewhere: from zero it
+    barely moved within a CPU budget. Added to the relation attention's logits, it lets
+    the slot holding "bowl" in "left of the mug and behind the bowl" prefer the words near its own
+    noun in the tree ("behind", two steps up) to those near the other one: without it every slot's
+    relation attention read the same mixture of all relation words (docs/model.md, "Relation
+    binding").
+
+    Shapes:
+        object_attn (B, N, L), tree_path (B, L, L) -> (B, H, N, L).
+    """
+
+    def __init__(self, config: ParagonConfig):
+        super().__init__()
+        self.table = nn.Embedding(NUM_TREE_PATHS, config.attn_heads)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        with torch.no_grad():
+            self.table.weight.zero_()
+            for path in range(1, NUM_TREE_PATHS):
+                up, down = path_steps(path)
+                if 1 <= up <= 3 and down <= 1:
+                    self.table.weight[path] = BINDING_PRIOR
+
+    def forward(self, object_attn: Tensor, tree_path: Tensor) -> Tensor:
+        per_pair = self.table(tree_path)  # (B, L, L, H): how token m looks from token l
+        return torch.einsum("bnl,blmh->bhnm", object_attn, per_pair)
 
 
 @dataclass
@@ -266,11 +311,12 @@ class SoftParser(nn.Module):
     multi-head attention from the slots does); a multi-head attention from the slots (query) to
     the structural features (key) gives the relation-phrase attentions :math:`a^n_\text{rel}`.
     Phrase embeddings are attention-weighted sums of word embeddings,
-    :math:`\varphi_\gamma = \sum_l a_{\gamma,l}\,\omega_l`.
+    :math:`\varphi_\gamma = \sum_l a_{\gamma,l}\,\omega_l`. With ``relation_binding`` the
+    relation attention's logits also get :class:`RelationBinding`'s tree-path bias.
 
     Shapes:
-        word_emb (B, L, Dw), token_mask (B, L), pos_ids (B, L), edge_index (2, E), edge_type (E,)
-        -> :class:`Triplets`.
+        word_emb (B, L, Dw), token_mask (B, L), pos_ids (B, L), edge_index (2, E), edge_type (E,),
+        tree_path (B, L, L) (read only with ``relation_binding``) -> :class:`Triplets`.
     """
 
     def __init__(self, config: ParagonConfig):
@@ -282,6 +328,7 @@ class SoftParser(nn.Module):
             AttentionWeights(config.struct_dim, config.attn_heads) if config.object_attention == "mha" else None
         )
         self.relation_mha = AttentionWeights(config.struct_dim, config.attn_heads)
+        self.binding = RelationBinding(config) if config.relation_binding else None
         self.recovery = SentenceRecovery(config)
 
     def forward(
@@ -292,13 +339,19 @@ class SoftParser(nn.Module):
         edge_index: Tensor,
         edge_type: Tensor,
         generator: torch.Generator | None = None,
+        tree_path: Tensor | None = None,
     ) -> Triplets:
         x = self.mpnn(pos_ids, token_mask, edge_index, edge_type, word_emb)  # (B, L, S)
         a_subj = masked_softmax(self.subject(x).squeeze(-1), token_mask)  # (B, L)
         slots, a_obj = self.slots(x, token_mask, generator)  # (B, N, S), (B, N, L)
         if self.object_mha is not None:
             a_obj = self.object_mha(slots, x, token_mask)
-        a_rel = self.relation_mha(slots, x, token_mask)  # (B, N, L)
+        bias = None
+        if self.binding is not None:
+            if tree_path is None:
+                raise ValueError("relation_binding needs the batch's tree_path (B, L, L)")
+            bias = self.binding(a_obj, tree_path)  # (B, H, N, L)
+        a_rel = self.relation_mha(slots, x, token_mask, bias)  # (B, N, L)
         subj = torch.einsum("bl,bld->bd", a_subj, word_emb)  # (B, Dw)
         obj, rel = a_obj @ word_emb, a_rel @ word_emb  # (B, N, Dw)
         per_token = (
@@ -776,7 +829,8 @@ class ParagonModel(nn.Module):
         alpha = self.config.alpha(self.training) if alpha is None else alpha
         words, token_mask, obj_mask = batch["word_emb"], batch["token_mask"], batch["obj_mask"]
         if self.parser is not None:
-            t = self.parser(words, token_mask, batch["pos_ids"], batch["edge_index"], batch["edge_type"], generator)
+            graph = (batch["pos_ids"], batch["edge_index"], batch["edge_type"])
+            t = self.parser(words, token_mask, *graph, generator, batch.get("tree_path"))
         else:
             t = sentence_triplets(words, token_mask, self.config.num_slots)
         phrases = torch.cat([t.subject_emb[:, None], t.object_emb], dim=1)  # (B, 1 + N, Dw)

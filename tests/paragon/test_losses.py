@@ -7,11 +7,13 @@ from paragon.losses import (
     match_references,
     mixture_nll,
     paragon_loss,
+    phrase_spread,
     reference_log_belief,
     reference_nll,
     relation_ce,
 )
 from paragon.modeling_paragon import ParagonModel
+from paragon.parsing import FAR_IN_TREE, TREE_STEPS, Parse, batch_parses, tree_distance
 from tests.paragon.factories import make_batch, small_config
 
 
@@ -96,3 +98,46 @@ def test_program_supervision_adds_its_terms_and_reaches_the_parser():
     (loss - base).backward()  # the two supervision terms alone
     assert model.parser.slots.slots_mu.grad.abs().sum() > 0
     assert model.parser.relation_mha.q.weight.grad.abs().sum() > 0  # relation phrases learn to pair
+
+
+def test_tree_distance_counts_steps_and_puts_long_paths_far():
+    ids = torch.tensor([[1 + 2 * (TREE_STEPS + 1) + 1, 1, 0]])  # up 2 down 1, the token itself, too long
+    assert tree_distance(ids).tolist() == [[3.0, 0.0, float(FAR_IN_TREE)]]
+
+
+def test_phrase_spread_charges_a_slot_for_nouns_far_apart_in_the_tree():
+    # "put red ball left of box": put -> ball -> red; put -> left -> of -> box
+    parse = Parse(
+        text="put red ball left of box",
+        tokens=("put", "red", "ball", "left", "of", "box"),
+        offsets=(0, 4, 8, 13, 18, 21),
+        pos_ids=(16, 1, 8, 3, 2, 8),
+        heads=(0, 2, 0, 0, 3, 4),
+        dep_ids=(0, 6, 21, 4, 39, 35),
+    )
+    tree = batch_parses([parse])["tree_path"]  # (1, L, L)
+    attn = torch.zeros(1, 3, 6)
+    attn[0, 0, [1, 2]] = 0.5  # "red ball": one phrase
+    attn[0, 1, [2, 5]] = 0.5  # "ball" and "box": two references in one slot
+    attn[0, 2, [0, 5]] = 0.5  # an unmatched slot, however spread, costs nothing
+    one_phrase = phrase_spread(attn, tree, torch.tensor([[0]]))
+    two_nouns = phrase_spread(attn, tree, torch.tensor([[1]]))
+    assert torch.isclose(one_phrase, torch.tensor(2 * 0.25 * 1 / FAR_IN_TREE))  # red -> ball: 1 step
+    assert torch.isclose(two_nouns, torch.tensor(2 * 0.25 * 4 / FAR_IN_TREE))  # ball -> put -> left -> of -> box
+    assert phrase_spread(attn, tree, torch.tensor([[-1]])) == 0
+    both = phrase_spread(attn, tree, torch.tensor([[0, 1]]))
+    assert torch.isclose(both, (one_phrase + two_nouns) / 2)
+
+
+def test_phrase_spread_term_reaches_the_slots_with_soft_parsing_only():
+    config = small_config(reference_supervision=True, phrase_spread_weight=3.0)
+    batch = make_batch(config)
+    model = ParagonModel(config)
+    out = model(batch, alpha=0.5)
+    loss, parts = paragon_loss(out, batch, config)
+    base, _ = paragon_loss(out, batch, config.replace(phrase_spread_weight=0.0))
+    assert parts["spread"] > 0 and torch.allclose(loss, base + 3.0 * parts["spread"])
+    (loss - base).backward()  # the spread term alone
+    assert model.parser.slots.slots_mu.grad.abs().sum() > 0
+    ablation = config.replace(soft_parsing=False)
+    assert "spread" not in paragon_loss(ParagonModel(ablation)(batch, alpha=0.5), batch, ablation)[1]

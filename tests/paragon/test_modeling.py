@@ -5,16 +5,18 @@ import torch
 
 from paragon.losses import mixture_nll, paragon_loss
 from paragon.modeling_paragon import (
+    AttentionWeights,
     DependencyMPNN,
     Grounding,
     ParagonModel,
     ParticleGNN,
+    RelationBinding,
     SlotAttention,
     SoftParser,
     masked_softmax,
     soft_resample,
 )
-from paragon.parsing import Parse, batch_parses
+from paragon.parsing import TREE_STEPS, Parse, batch_parses
 from paragon_data.relations import COLLISION_CLEARANCE
 from tests.paragon.factories import collate, make_batch, make_example, small_config
 
@@ -27,7 +29,8 @@ def padded_pair(config):
 
 
 def parser_inputs(batch):
-    return batch["word_emb"], batch["token_mask"], batch["pos_ids"], batch["edge_index"], batch["edge_type"]
+    graph = batch["pos_ids"], batch["edge_index"], batch["edge_type"]
+    return batch["word_emb"], batch["token_mask"], *graph, None, batch["tree_path"]
 
 
 def close(a, b):
@@ -94,17 +97,45 @@ def test_token_positions_tell_apart_nouns_in_the_same_role():
     assert (with_positions[2] - with_positions[4]).abs().max() > 1e-2
 
 
+def test_relation_binding_points_each_slot_at_the_words_above_its_own_noun():
+    # "put left of ball behind of box": ball is two steps below "left", box two below "behind".
+    parse = Parse(
+        text="put left of ball behind of box",
+        tokens=("put", "left", "of", "ball", "behind", "of", "box"),
+        offsets=(0, 4, 9, 12, 17, 24, 27),
+        pos_ids=(16, 3, 2, 8, 2, 2, 8),
+        heads=(0, 0, 1, 2, 0, 4, 5),
+        dep_ids=(0, 4, 39, 35, 39, 39, 35),
+    )
+    config = small_config(relation_binding=True)
+    binding = RelationBinding(config)
+    with torch.no_grad():
+        binding.table.weight[1 + 2 * (TREE_STEPS + 1)] = 20.0  # "two steps above my object words"
+    tree = batch_parses([parse])["tree_path"]  # (1, L, L)
+    object_attn = torch.zeros(1, 2, 7)
+    object_attn[0, 0, 3] = object_attn[0, 1, 6] = 1.0  # slot 0 holds "ball", slot 1 "box"
+    attention = AttentionWeights(config.struct_dim, config.attn_heads)
+    torch.nn.init.zeros_(attention.q.weight), torch.nn.init.zeros_(attention.q.bias)  # the bias alone decides
+    relation_attn = attention(torch.zeros(1, 2, config.struct_dim), torch.zeros(1, 7, config.struct_dim),
+                              torch.ones(1, 7, dtype=torch.bool), binding(object_attn, tree))  # fmt: skip
+    assert relation_attn[0, 0, 1] > 0.99 and relation_attn[0, 1, 4] > 0.99
+
+
 # ---- masks: padding never leaks ---------------------------------------------------------------
 
 
-@pytest.mark.parametrize("object_attention, words", [("slot", False), ("mha", False), ("slot", True)])
-def test_padding_does_not_change_the_parser(object_attention, words):
-    config = small_config(object_attention=object_attention, parser_words=words)
+@pytest.mark.parametrize(
+    "object_attention, words, binding", [("slot", False, False), ("mha", False, False), ("slot", True, True)]
+)
+def test_padding_does_not_change_the_parser(object_attention, words, binding):
+    config = small_config(object_attention=object_attention, parser_words=words, relation_binding=binding)
     one, two = padded_pair(config)
     parser = SoftParser(config).eval()
     if words:  # a trained word projection (it starts at zero)
         torch.nn.init.normal_(parser.mpnn.words[1].weight)
         torch.nn.init.normal_(parser.mpnn.words[1].bias)
+    if binding:  # a trained binding table (it starts at zero)
+        torch.nn.init.normal_(parser.binding.table.weight)
     a, b = parser(*parser_inputs(one)), parser(*parser_inputs(two))
     n = one["token_mask"].shape[1]
     close(a.subject_attn, b.subject_attn[:1, :n])

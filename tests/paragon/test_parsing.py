@@ -8,6 +8,7 @@ from paragon.parsing import (
     POS_ID,
     POS_TAGS,
     ROOT_LOOP,
+    TREE_STEPS,
     UNKNOWN_DEP,
     Parse,
     batch_parses,
@@ -61,3 +62,31 @@ def test_batch_parses_offsets_edges_by_sentence_slot(nlp):
     assert first.max() < len(a)  # sentence 0's nodes are slots 0..len(a)-1
     assert ei[:, 2 * len(a) - 1 :].min() >= L  # sentence 1's nodes start at L
     assert out["edge_type"].shape == (ei.shape[1],) and out["edge_type"].dtype == torch.long
+
+
+def path_id(up: int, down: int) -> int:
+    return 1 + up * (TREE_STEPS + 1) + down
+
+
+def test_tree_paths_count_the_steps_up_to_the_common_ancestor_and_down(nlp):
+    p = parse(SENTENCE, nlp)  # put -> to -> left -> of -> mug; put -> plate; mug -> silver
+    put, plate, left, mug, silver = (p.tokens.index(w) for w in ("put", "plate", "left", "mug", "silver"))
+    paths = p.tree_paths
+    assert (paths.diagonal() == path_id(0, 0)).all()
+    assert paths[mug, left] == path_id(2, 0) and paths[left, mug] == path_id(0, 2)
+    assert paths[silver, left] == path_id(3, 0)
+    assert paths[plate, put] == path_id(1, 0) and paths[plate, left] == path_id(1, 2)
+    assert paths[silver, plate] == 0  # five steps up to "put", one down: too long
+
+
+def test_tree_paths_of_separate_sentences_are_unrelated():
+    two = Parse(text="go now", tokens=("go", "now"), offsets=(0, 3), pos_ids=(16, 3), heads=(0, 1), dep_ids=(0, 0))
+    assert (two.tree_paths == [[path_id(0, 0), 0], [0, path_id(0, 0)]]).all()
+
+
+def test_batch_parses_pads_tree_paths_with_zero(nlp):
+    a, b = parse_many(["put the mug", SENTENCE], nlp)
+    tree = batch_parses([a, b])["tree_path"]
+    assert tree.shape == (2, len(b), len(b)) and tree.dtype == torch.long
+    assert (tree[0, : len(a), : len(a)] == torch.from_numpy(a.tree_paths)).all()
+    assert not tree[0, len(a) :].any() and not tree[0, :, len(a) :].any()

@@ -1,0 +1,127 @@
+"""Benchmark: how a trained model reads instructions, per category: grounding and relation binding.
+
+    python benchmarks/reading.py --workspace WS --ckpt RUN [--ckpt RUN2 ...] [--split test]
+                                 [--limit 1500] [--seed 0] [--out reading.json]
+
+For a sample of structured examples (``--limit``, drawn with ``--seed`` from the split) it runs
+the model once in eval mode and reports, per category (single / comp / comp*):
+
+- ``subject``: the moved object has the subject's highest belief;
+- ``reference``: each reference of the program has some slot whose highest belief is one of the
+  objects its expression matches (the slot that puts most belief on them "holds" it);
+- ``relation``: the slot holding a reference names that reference's relation with the relation
+  head (needs ``relation_supervision``): whether the relation phrase the GNN reads in that slot
+  is the right one, the binding of relation words to object words;
+- ``success`` with the model's inference settings, and ``success_grounded``: over the examples
+  whose subject and references are all grounded.
+
+Success lost with everything grounded is the placement's or the binding's; comparing
+``relation`` across categories shows whether compositions lose their relations. Prints one JSON
+object (also written to ``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from paragon.cache import Encoders, attach_features  # noqa: E402
+from paragon.data import DataSelection, Example, collate, load_selection  # noqa: E402
+from paragon.evaluation import category_of, predict_examples, score  # noqa: E402
+from paragon.training import Checkpoint, load_checkpoint, resolve_checkpoint  # noqa: E402
+from paragon_data.workspace import open_workspace  # noqa: E402
+
+
+@torch.no_grad()
+def reading_facts(checkpoint: Checkpoint, examples: list[Example], batch_size: int = 64) -> list[dict]:
+    """Per example: the category, whether the subject and each reference are grounded, and
+    whether each held reference's slot names its relation (None without a relation head)."""
+    model = checkpoint.model.eval()
+    facts = []
+    for start in range(0, len(examples), batch_size):
+        chunk = examples[start : start + batch_size]
+        batch = collate(chunk)
+        out = model(batch, generator=torch.Generator().manual_seed(start))
+        subject = out.subject_belief.argmax(-1) == batch["subject_index"]  # (B,)
+        top = out.object_belief.argmax(-1)  # (B, N): each slot's most believed object
+        named = None if out.relation_logits is None else out.relation_logits.argmax(-1)  # (B, N)
+        for i, ex in enumerate(chunk):
+            candidates = batch["ref_candidates"][i]  # (R, O)
+            refs = [r for r in range(candidates.shape[0]) if candidates[r].any()]
+            holder = [int(out.object_belief[i][:, candidates[r]].sum(-1).argmax()) for r in refs]  # slot per ref
+            facts.append(
+                {
+                    "category": category_of(ex),
+                    "subject": bool(subject[i]),
+                    "references": [bool(candidates[r, top[i]].any()) for r in refs],
+                    "relations": None
+                    if named is None
+                    else [bool(named[i, n] == batch["ref_relation"][i, r]) for r, n in zip(refs, holder)],
+                }
+            )
+    return facts
+
+
+def summary(facts: list[dict], success: np.ndarray) -> dict[str, dict]:
+    """Percentages per category (and over all examples)."""
+    groups: dict[str, list[int]] = defaultdict(list)
+    for i, f in enumerate(facts):
+        groups[f["category"]].append(i)
+        groups["all"].append(i)
+    out = {}
+    for name, idx in sorted(groups.items()):
+        chosen = [facts[i] for i in idx]
+        grounded = [i for i in idx if facts[i]["subject"] and all(facts[i]["references"])]
+        row = {
+            "examples": len(idx),
+            "subject": np.mean([f["subject"] for f in chosen]),
+            "reference": np.mean([r for f in chosen for r in f["references"]]),
+            "relation": None
+            if chosen[0]["relations"] is None
+            else np.mean([r for f in chosen for r in f["relations"]]),
+            "success": success[idx].mean(),
+            "grounded": len(grounded) / len(idx),
+            "success_grounded": success[grounded].mean() if grounded else None,
+        }
+        out[name] = {k: v if k == "examples" or v is None else round(100 * float(v), 1) for k, v in row.items()}
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workspace", type=Path, required=True)
+    parser.add_argument("--ckpt", action="append", required=True, help="a checkpoint, run folder or run id")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--limit", type=int, default=1500, help="examples drawn from the split (0 = all)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    ws = open_workspace(args.workspace)
+    examples = load_selection(ws, DataSelection(split=args.split, source="template"))
+    if args.limit and args.limit < len(examples):
+        picked = np.random.default_rng(args.seed).permutation(len(examples))[: args.limit]
+        examples = [examples[i] for i in sorted(picked)]
+    result = {"split": args.split, "examples": len(examples), "seed": args.seed, "runs": {}}
+    for spec in args.ckpt:
+        checkpoint = load_checkpoint(resolve_checkpoint(ws, spec))
+        attach_features(examples, ws, Encoders(checkpoint.config), f"template-{args.split}")
+        success = score(examples, predict_examples(checkpoint, examples, args.seed))
+        result["runs"][spec] = summary(reading_facts(checkpoint, examples), success)
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
