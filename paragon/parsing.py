@@ -155,8 +155,8 @@ class Parse:
 
     @cached_property
     def tree_paths(self) -> np.ndarray:
-        """``(n, n)`` path id of every token pair (module docstring); worked out once per parse,
-        as every training epoch collates the same parses again."""
+        """``(n, n)`` int8 path id of every token pair (module docstring); worked out once per
+        parse, as every training epoch collates the same parses again."""
         n = len(self.tokens)
         far = n + TREE_STEPS + 1  # more steps than any path has, and than an id allows
         up = np.full((n, n), far)  # up[l, a]: steps from l up to its ancestor a (far: not one)
@@ -170,7 +170,7 @@ class Parse:
         u = np.take_along_axis(up, lca, axis=1)  # (n, n) steps from l up to it
         d = up[np.arange(n)[None, :], lca]  # (n, n) steps from m up to it
         inside = (u <= TREE_STEPS) & (d <= TREE_STEPS)
-        return np.where(inside, 1 + u * (TREE_STEPS + 1) + d, 0).astype(np.int64)
+        return np.where(inside, path_id(u, d), 0).astype(np.int8)  # kept with the parse: small
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -208,9 +208,14 @@ def parse_many(texts: Iterable[str], nlp, batch_size: int = 256) -> list[Parse]:
     return [from_doc(doc) for doc in nlp.pipe(texts, batch_size=batch_size)]
 
 
-def path_steps(path_id: int | Tensor) -> tuple[int | Tensor, int | Tensor]:
-    """Steps (up, down) of a tree path id > 0 (module docstring)."""
-    return (path_id - 1) // (TREE_STEPS + 1), (path_id - 1) % (TREE_STEPS + 1)
+def path_id(up: Any, down: Any) -> Any:
+    """The id of the tree path with ``up`` and ``down`` steps, each <= ``TREE_STEPS`` (ints or arrays)."""
+    return 1 + up * (TREE_STEPS + 1) + down
+
+
+def path_steps(path: int | Tensor) -> tuple[int | Tensor, int | Tensor]:
+    """Steps (up, down) of a tree path id > 0: the inverse of :func:`path_id`."""
+    return (path - 1) // (TREE_STEPS + 1), (path - 1) % (TREE_STEPS + 1)
 
 
 def tree_distance(tree_path: Tensor) -> Tensor:

@@ -13,7 +13,7 @@ from paragon.losses import (
     relation_ce,
 )
 from paragon.modeling_paragon import ParagonModel
-from paragon.parsing import FAR_IN_TREE, TREE_STEPS, Parse, batch_parses, tree_distance
+from paragon.parsing import FAR_IN_TREE, Parse, batch_parses, path_id, tree_distance
 from tests.paragon.factories import make_batch, small_config
 
 
@@ -101,7 +101,7 @@ def test_program_supervision_adds_its_terms_and_reaches_the_parser():
 
 
 def test_tree_distance_counts_steps_and_puts_long_paths_far():
-    ids = torch.tensor([[1 + 2 * (TREE_STEPS + 1) + 1, 1, 0]])  # up 2 down 1, the token itself, too long
+    ids = torch.tensor([[path_id(2, 1), path_id(0, 0), 0]])  # up 2 down 1, the token itself, too long
     assert tree_distance(ids).tolist() == [[3.0, 0.0, float(FAR_IN_TREE)]]
 
 

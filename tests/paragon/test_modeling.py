@@ -16,7 +16,7 @@ from paragon.modeling_paragon import (
     masked_softmax,
     soft_resample,
 )
-from paragon.parsing import TREE_STEPS, Parse, batch_parses
+from paragon.parsing import Parse, batch_parses, path_id
 from paragon_data.relations import COLLISION_CLEARANCE
 from tests.paragon.factories import collate, make_batch, make_example, small_config
 
@@ -110,7 +110,7 @@ def test_relation_binding_points_each_slot_at_the_words_above_its_own_noun():
     config = small_config(relation_binding=True)
     binding = RelationBinding(config)
     with torch.no_grad():
-        binding.table.weight[1 + 2 * (TREE_STEPS + 1)] = 20.0  # "two steps above my object words"
+        binding.table.weight[path_id(2, 0)] = 20.0  # "two steps above my object words"
     tree = batch_parses([parse])["tree_path"]  # (1, L, L)
     object_attn = torch.zeros(1, 2, 7)
     object_attn[0, 0, 3] = object_attn[0, 1, 6] = 1.0  # slot 0 holds "ball", slot 1 "box"
@@ -134,7 +134,7 @@ def test_padding_does_not_change_the_parser(object_attention, words, binding):
     if words:  # a trained word projection (it starts at zero)
         torch.nn.init.normal_(parser.mpnn.words[1].weight)
         torch.nn.init.normal_(parser.mpnn.words[1].bias)
-    if binding:  # a trained binding table (it starts at zero)
+    if binding:  # a trained binding table (it starts at a fixed prior)
         torch.nn.init.normal_(parser.binding.table.weight)
     a, b = parser(*parser_inputs(one)), parser(*parser_inputs(two))
     n = one["token_mask"].shape[1]

@@ -8,13 +8,14 @@ from paragon.parsing import (
     POS_ID,
     POS_TAGS,
     ROOT_LOOP,
-    TREE_STEPS,
     UNKNOWN_DEP,
     Parse,
     batch_parses,
     from_doc,
     parse,
     parse_many,
+    path_id,
+    path_steps,
 )
 
 SENTENCE = "put the plate to the left of the silver mug"
@@ -64,10 +65,6 @@ def test_batch_parses_offsets_edges_by_sentence_slot(nlp):
     assert out["edge_type"].shape == (ei.shape[1],) and out["edge_type"].dtype == torch.long
 
 
-def path_id(up: int, down: int) -> int:
-    return 1 + up * (TREE_STEPS + 1) + down
-
-
 def test_tree_paths_count_the_steps_up_to_the_common_ancestor_and_down(nlp):
     p = parse(SENTENCE, nlp)  # put -> to -> left -> of -> mug; put -> plate; mug -> silver
     put, plate, left, mug, silver = (p.tokens.index(w) for w in ("put", "plate", "left", "mug", "silver"))
@@ -77,6 +74,7 @@ def test_tree_paths_count_the_steps_up_to_the_common_ancestor_and_down(nlp):
     assert paths[silver, left] == path_id(3, 0)
     assert paths[plate, put] == path_id(1, 0) and paths[plate, left] == path_id(1, 2)
     assert paths[silver, plate] == 0  # five steps up to "put", one down: too long
+    assert path_steps(path_id(2, 1)) == (2, 1)
 
 
 def test_tree_paths_of_separate_sentences_are_unrelated():
