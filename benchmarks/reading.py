@@ -12,6 +12,10 @@ the model once in eval mode and reports, per category (single / comp / comp*):
 - ``relation``: the slot holding a reference names that reference's relation with the relation
   head (needs ``relation_supervision``): whether the relation phrase the GNN reads in that slot
   is the right one, the binding of relation words to object words;
+- ``object_words`` and ``relation_words``: the share of the holding slot's object attention on
+  the reference's own words, and of its relation attention on that reference's relation words
+  (``paragon.phrases``; mean over the references whose words were found): whether the slot
+  reads the right words at all;
 - ``success`` with the model's inference settings, and ``success_grounded``: over the examples
   whose subject and references are all grounded.
 
@@ -44,8 +48,9 @@ from paragon_data.workspace import open_workspace  # noqa: E402
 
 @torch.no_grad()
 def reading_facts(checkpoint: Checkpoint, examples: list[Example], batch_size: int = 64) -> list[dict]:
-    """Per example: the category, whether the subject and each reference are grounded, and
-    whether each held reference's slot names its relation (None without a relation head)."""
+    """Per example: the category, whether the subject and each reference are grounded, whether
+    each held reference's slot names its relation (None without a relation head), and the share
+    of that slot's attentions on the reference's words and relation words (None where not found)."""
     model = checkpoint.model.eval()
     facts = []
     for start in range(0, len(examples), batch_size):
@@ -59,6 +64,7 @@ def reading_facts(checkpoint: Checkpoint, examples: list[Example], batch_size: i
             candidates = batch["ref_candidates"][i]  # (R, O)
             refs = [r for r in range(candidates.shape[0]) if candidates[r].any()]
             holder = [int(out.object_belief[i][:, candidates[r]].sum(-1).argmax()) for r in refs]  # slot per ref
+            words, relation_words = batch["ref_words"][i], batch["rel_words"][i]  # (R, L)
             facts.append(
                 {
                     "category": category_of(ex),
@@ -67,9 +73,21 @@ def reading_facts(checkpoint: Checkpoint, examples: list[Example], batch_size: i
                     "relations": None
                     if named is None
                     else [bool(named[i, n] == batch["ref_relation"][i, r]) for r, n in zip(refs, holder)],
+                    "object_words": [share(out.object_attn[i, n], words[r]) for r, n in zip(refs, holder)],
+                    "relation_words": [share(out.relation_attn[i, n], relation_words[r]) for r, n in zip(refs, holder)],
                 }
             )
     return facts
+
+
+def share(attn: torch.Tensor, words: torch.Tensor) -> float | None:
+    """The attention (L,) on the words (L,) bool; None when there are none."""
+    return float(attn[words].sum()) if words.any() else None
+
+
+def mean_of(values: list[float | None]) -> float | None:
+    found = [v for v in values if v is not None]
+    return float(np.mean(found)) if found else None
 
 
 def summary(facts: list[dict], success: np.ndarray) -> dict[str, dict]:
@@ -89,6 +107,8 @@ def summary(facts: list[dict], success: np.ndarray) -> dict[str, dict]:
             "relation": None
             if chosen[0]["relations"] is None
             else np.mean([r for f in chosen for r in f["relations"]]),
+            "object_words": mean_of([v for f in chosen for v in f["object_words"]]),
+            "relation_words": mean_of([v for f in chosen for v in f["relation_words"]]),
             "success": success[idx].mean(),
             "grounded": len(grounded) / len(idx),
             "success_grounded": success[grounded].mean() if grounded else None,

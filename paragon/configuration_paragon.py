@@ -81,6 +81,7 @@ class ParagonConfig:
     reference_weight: float = 1.0
     relation_weight: float = 1.0
     phrase_spread_weight: float = 0.0  # the object phrases' tree spread J_spread (0: off; ours)
+    phrase_weight: float = 0.0  # the template phrases' supervision J_phrase (0: off; ours)
 
     # Ablation switches (paper, Table "Ablation Study") and the optional supervision terms, all
     # read from the task's program: the subject's cross-entropy (paper), and the reference
@@ -126,7 +127,14 @@ class ParagonConfig:
         for name in ("alpha_train", "alpha_eval"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
-        weights = ("recovery_weight", "subject_weight", "reference_weight", "relation_weight", "phrase_spread_weight")
+        weights = (
+            "recovery_weight",
+            "subject_weight",
+            "reference_weight",
+            "relation_weight",
+            "phrase_spread_weight",
+            "phrase_weight",
+        )
         for name in ("particle_init_std", *weights, "logit_scale_init"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -46,6 +46,7 @@ import pandas as pd
 import torch
 
 from paragon.parsing import batch_parses
+from paragon.phrases import ObjectWords, phrase_targets
 from paragon_data.camera import TABLE_TOP_Z, Camera
 from paragon_data.programs import Program
 from paragon_data.relations import RELATIONS, Frame, Layout
@@ -136,6 +137,7 @@ class TaskRecord:
         visible: ``(O,)`` whether the box came from the segmentation (else projected).
         bounds: ``(xmin, xmax, ymin, ymax)`` workspace bounds, metres.
         after: ``(2,)`` the target's true placement, metres.
+        objects: what each object is, as the generator's grammar words it (``paragon.phrases``).
     """
 
     task_id: str
@@ -160,6 +162,7 @@ class TaskRecord:
     image_path: str
     image_size: tuple[int, int]
     camera: str
+    objects: tuple[ObjectWords, ...]
 
     @property
     def layout(self) -> Layout:
@@ -306,7 +309,8 @@ def load_tasks(workspace: Workspace, task_ids: Sequence[str]) -> dict[str, TaskR
         ).fetchall()
         object_rows = con.execute(
             """
-            SELECT t.task_id, o.obj_index, o.x, o.y, o.footprint_radius, o.z, b.x0, b.y0, b.x1, b.y1
+            SELECT t.task_id, o.obj_index, o.x, o.y, o.footprint_radius, o.z, b.x0, b.y0, b.x1, b.y1,
+                   o.catalog_id, o.kind, o.colour, o.size
             FROM wanted w JOIN tasks t USING (task_id) JOIN objects o USING (scene_id)
             LEFT JOIN boxes b ON b.image_id = t.task_id || '-before' AND b.obj_index = o.obj_index
             ORDER BY t.task_id, o.obj_index
@@ -331,6 +335,7 @@ def load_tasks(workspace: Workspace, task_ids: Sequence[str]) -> dict[str, TaskR
         boxes = np.zeros((len(objs), 4), dtype=float)
         for k, o in enumerate(objs):
             boxes[k] = o[5:9] if o[5] is not None else _projected_box(camera, centres[k], radii[k], width, height)
+        words = tuple(ObjectWords(*o[9:13]) for o in objs)
         records[task_id] = TaskRecord(
             task_id=task_id,
             scene_id=scene_id,
@@ -354,6 +359,7 @@ def load_tasks(workspace: Workspace, task_ids: Sequence[str]) -> dict[str, TaskR
             image_path=path,
             image_size=(int(width), int(height)),
             camera=camera,
+            objects=words,
         )
     return records
 
@@ -495,6 +501,8 @@ def collate(examples: Sequence[Example], device: torch.device | str | None = Non
         "subject_index": torch.tensor([ex.subject_index for ex in examples], dtype=torch.long),
         **reference_targets([ex.program for ex in examples], objects),
     }
+    R = batch["ref_candidates"].shape[1]
+    batch.update(phrase_targets([(ex.parse, ex.task.objects, ex.program) for ex in examples], R, length))
     if all(ex.obj_feat is not None for ex in examples):
         dv = examples[0].obj_feat.shape[-1]
         obj_feat = torch.zeros(b, objects, dv)

@@ -3,7 +3,8 @@ r"""The training objective (paper, "End-to-end Training").
 .. math::
     \mathcal{J} = \underbrace{-\log \sum_k w^*_k \exp\big(-\|x^*_k - \bar x\|^2 / 2\sigma^2\big)}_{\text{nll}}
         + \lambda\,\mathcal{J}_s \;[+\; \mu\,\mathrm{CE}(b_\text{subj}, m_\text{subj})]
-        \;[+\; \nu\,\mathcal{J}_\text{ref} + \rho\,\mathcal{J}_\text{rel} + \kappa\,\mathcal{J}_\text{spread}]
+        \;[+\; \nu\,\mathcal{J}_\text{ref} + \rho\,\mathcal{J}_\text{rel} + \kappa\,\mathcal{J}_\text{spread}
+        + \eta\,\mathcal{J}_\text{phrase}]
 
 averaged over the batch, with sigma = 0.12 in normalised coordinates (0.06 of the workspace
 size). The Gaussian's normalising constant is left out: it does not depend on the parameters.
@@ -111,13 +112,33 @@ def phrase_spread(object_attn: Tensor, tree_path: Tensor, assign: Tensor) -> Ten
     return spread[b, assign[b, r]].sum() / max(len(b), 1)
 
 
+def phrase_nll(attn: Tensor, words: Tensor, assign: Tensor) -> Tensor:
+    r"""How little of a matched slot's attention falls on its reference's words:
+    :math:`-\frac{1}{|r|}\sum_r \log\big(\sum_{l \in W_r} a^{\pi(r)}_l + \epsilon\big)` over the
+    matched references whose words were found (``paragon.phrases``). With the object attention
+    and ``ref_words`` the slot reads its reference's description, with the relation attention
+    and ``rel_words`` that reference's relation words: "left" for "the bowl" and "behind" for
+    "the plate" of "left of the bowl and behind the plate", which no slot learnt to keep apart
+    from the placement loss (docs/model.md, "Phrase supervision").
+
+    Shapes:
+        attn (B, N, L), words (B, R, L) bool, assign (B, R) -> () (0 when nothing is matched).
+    """
+    L = attn.shape[-1]
+    picked = attn.gather(1, assign.clamp(min=0)[..., None].expand(-1, -1, L))  # (B, R, L)
+    mass = (picked * words).sum(dim=-1)  # (B, R)
+    counted = (assign >= 0) & words.any(dim=-1)  # (B, R)
+    return -(torch.log(mass + 1e-6) * counted).sum() / counted.sum().clamp(min=1)
+
+
 def paragon_loss(
     output: ParagonOutput, batch: dict[str, Tensor], config: ParagonConfig
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """The scalar loss to back-propagate and its detached parts (``nll``, ``recovery``, and
-    ``subject`` / ``reference`` / ``relation`` / ``spread`` with ``config.subject_supervision`` /
-    ``reference_supervision`` / ``relation_supervision`` / ``phrase_spread_weight`` (with soft
-    parsing); ``loss`` is the total)."""
+    ``subject`` / ``reference`` / ``relation`` / ``spread`` / ``phrase`` with
+    ``config.subject_supervision`` / ``reference_supervision`` / ``relation_supervision`` /
+    ``phrase_spread_weight`` / ``phrase_weight`` (the last two with soft parsing); ``loss`` is
+    the total)."""
     nll = mixture_nll(output.particles, output.log_weights, batch["target_pos"], config.sigma).mean()
     recovery = output.recovery_loss.mean()
     loss = nll + config.recovery_weight * recovery
@@ -127,7 +148,8 @@ def paragon_loss(
         loss = loss + config.subject_weight * subject
         parts["subject"] = subject
     spread_term = config.phrase_spread_weight > 0 and config.soft_parsing
-    if config.reference_supervision or config.relation_supervision or spread_term:
+    phrase_term = config.phrase_weight > 0 and config.soft_parsing
+    if config.reference_supervision or config.relation_supervision or spread_term or phrase_term:
         log_belief = reference_log_belief(output.object_logits, batch["ref_candidates"])
         assign = match_references(log_belief, batch["ref_candidates"])
     if config.reference_supervision:
@@ -142,5 +164,11 @@ def paragon_loss(
         spread = phrase_spread(output.object_attn, batch["tree_path"], assign)
         loss = loss + config.phrase_spread_weight * spread
         parts["spread"] = spread
+    if phrase_term:
+        phrase = phrase_nll(output.object_attn, batch["ref_words"], assign) + phrase_nll(
+            output.relation_attn, batch["rel_words"], assign
+        )
+        loss = loss + config.phrase_weight * phrase
+        parts["phrase"] = phrase
     parts["loss"] = loss
     return loss, {name: value.detach() for name, value in parts.items()}

@@ -98,6 +98,8 @@ def collate(examples: list[dict]) -> dict[str, torch.Tensor]:
             torch.tensor([[(e["subject_index"] + 1) % e["obj_pos"].shape[0]] for e in examples]), n_obj
         ).bool(),  # (B, 1, O): one reference each, an object other than the subject
         ref_relation=torch.tensor([[b % 10] for b in range(B)]),  # (B, 1) a relation index each
+        ref_words=torch.arange(L).expand(B, 1, L) == 1,  # (B, 1, L): token 1 names the reference
+        rel_words=torch.arange(L).expand(B, 1, L) == 2,  # (B, 1, L): token 2 its relation
     )
     return batch
 

@@ -114,6 +114,9 @@ def test_collate_pads_and_masks(ws: Workspace, config: ParagonConfig) -> None:
         assert rows[: len(slots)] == slots and not any(rows[len(slots) :])
         names = [RELATIONS[k] for k in batch["ref_relation"][i, : len(slots)].tolist()]
         assert names == [clause.relation for clause in clauses for _ in clause.candidates]
+        # the generator's sentences name every reference and its relation (paragon.phrases)
+        assert batch["ref_words"][i, : len(slots)].any(-1).all() and batch["rel_words"][i, : len(slots)].any(-1).all()
+        assert not batch["ref_words"][i, len(slots) :].any() and not batch["ref_words"][i, :, len(ex.parse) :].any()
     assert batch["token_mask"].sum(1).tolist() == lengths and batch["obj_mask"].sum(1).tolist() == counts
     for i, (n, o) in enumerate(zip(lengths, counts)):
         assert torch.all(batch["word_emb"][i, n:] == 0) and torch.all(batch["pos_ids"][i, n:] == 0)

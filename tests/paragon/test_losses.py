@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -7,6 +8,7 @@ from paragon.losses import (
     match_references,
     mixture_nll,
     paragon_loss,
+    phrase_nll,
     phrase_spread,
     reference_log_belief,
     reference_nll,
@@ -129,15 +131,34 @@ def test_phrase_spread_charges_a_slot_for_nouns_far_apart_in_the_tree():
     assert torch.isclose(both, (one_phrase + two_nouns) / 2)
 
 
-def test_phrase_spread_term_reaches_the_slots_with_soft_parsing_only():
-    config = small_config(reference_supervision=True, phrase_spread_weight=3.0)
+def test_phrase_nll_is_the_attention_a_matched_slot_leaves_off_its_words():
+    attn = torch.tensor([[[0.8, 0.1, 0.1], [0.2, 0.3, 0.5]]])  # (1, N=2, L=3)
+    words = torch.tensor([[[False, True, True], [True, False, False], [False, False, False]]])  # (1, R=3, L)
+    assign = torch.tensor([[1, 0, -1]])  # reference 0 in slot 1, reference 1 in slot 0, 2 unmatched
+    expected = -(math.log(0.8 + 1e-6) + math.log(0.8 + 1e-6)) / 2
+    assert torch.isclose(phrase_nll(attn, words, assign), torch.tensor(expected))
+    assert phrase_nll(attn, words, torch.tensor([[0, 1, -1]])) > phrase_nll(attn, words, assign)  # wrong slots pay
+    nothing_found = torch.zeros_like(words)
+    assert phrase_nll(attn, nothing_found, assign) == 0
+
+
+@pytest.mark.parametrize(
+    "weight, part, reached",
+    [
+        ("phrase_spread_weight", "spread", ["slots.slots_mu"]),
+        ("phrase_weight", "phrase", ["slots.slots_mu", "relation_mha.q.weight"]),  # object and relation attention
+    ],
+)
+def test_phrase_terms_reach_the_parser_with_soft_parsing_only(weight, part, reached):
+    config = small_config(reference_supervision=True, **{weight: 3.0})
     batch = make_batch(config)
     model = ParagonModel(config)
     out = model(batch, alpha=0.5)
     loss, parts = paragon_loss(out, batch, config)
-    base, _ = paragon_loss(out, batch, config.replace(phrase_spread_weight=0.0))
-    assert parts["spread"] > 0 and torch.allclose(loss, base + 3.0 * parts["spread"])
-    (loss - base).backward()  # the spread term alone
-    assert model.parser.slots.slots_mu.grad.abs().sum() > 0
+    base, _ = paragon_loss(out, batch, config.replace(**{weight: 0.0}))
+    assert parts[part] > 0 and torch.allclose(loss, base + 3.0 * parts[part])
+    (loss - base).backward()  # the term alone
+    grads = dict(model.parser.named_parameters())
+    assert all(grads[name].grad.abs().sum() > 0 for name in reached)
     ablation = config.replace(soft_parsing=False)
-    assert "spread" not in paragon_loss(ParagonModel(ablation)(batch, alpha=0.5), batch, ablation)[1]
+    assert part not in paragon_loss(ParagonModel(ablation)(batch, alpha=0.5), batch, ablation)[1]

@@ -1,0 +1,142 @@
+"""Where a template instruction words each reference and its relation, as token masks.
+
+The generator's grammar (``paragon_data.instructions``) names a reference with the fewest words
+that pick it out (``describe``: "silver mug", or "silver mugs" when it is ambiguous) and puts
+the clause's relation words just before it ("to the left of the silver mug"). Both are found
+again here in the parsed text, so the phrase supervision term (``paragon.losses.phrase_nll``,
+docs/model.md, "Phrase supervision") can tell the slot matched to a reference which words are
+its object phrase and which its relation phrase.
+
+Per reference r (in ``paragon.data.reference_targets``' order: clause by clause, candidates in
+order):
+
+- its object words: the tokens of the first occurrence of its description, singular or plural,
+  that is not the moved object's own description;
+- its relation words: the tokens of ``RELATION_WORDS`` between the nearest description that
+  ends before the clause's first reference (the moved object's, or another reference's; the
+  start of the sentence when there is none) and that reference. Both references of "between
+  A and B" get the words before A.
+
+A reference whose description is not in the text (an instruction written by a person, a
+description the scene does not allow) gets empty masks, and the term skips it.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from paragon.parsing import Parse
+from paragon_data.instructions import RELATION_PHRASES, copies_of, describe
+from paragon_data.programs import Program
+
+# The words of the relation phrasings that say where ("left", "front", "beside"), not the
+# function words around them ("to the ... of").
+FUNCTION_WORDS = frozenset({"to", "the", "of", "on", "at", "in", "and"})
+RELATION_WORDS = (
+    frozenset(word for phrases in RELATION_PHRASES.values() for phrase in phrases for word in phrase.split())
+    - FUNCTION_WORDS
+)
+
+Span = tuple[int, int]  # characters [start, end) of the text
+
+
+@dataclass(frozen=True)
+class ObjectWords:
+    """An object as ``paragon_data.instructions`` describes it (its ``ObjectLike``)."""
+
+    catalog_id: str
+    kind: str
+    colour: str
+    size: str
+
+
+def _occurrences(text: str, phrase: str) -> list[Span]:
+    """Character spans of ``phrase`` as whole words in ``text`` (both lower case)."""
+    return [m.span() for m in re.finditer(rf"\b{re.escape(phrase)}\b", text)]
+
+
+def _description_spans(text: str, objects: Sequence[ObjectWords], members: Sequence[int]) -> list[Span]:
+    """Where the description of ``members`` occurs, singular or plural, in text order."""
+    try:
+        description = describe(objects, members)
+    except ValueError:
+        return []
+    spans = _occurrences(text, description.singular.lower()) + _occurrences(text, description.plural.lower())
+    return sorted(set(spans))
+
+
+def _overlaps(a: Span, b: Span) -> bool:
+    return a[0] < b[1] and b[0] < a[1]
+
+
+def _tokens_within(parse: Parse, span: Span) -> list[int]:
+    """Indices of the tokens that overlap the character span."""
+    return [
+        i
+        for i, (start, token) in enumerate(zip(parse.offsets, parse.tokens))
+        if _overlaps((start, start + len(token)), span)
+    ]
+
+
+def reference_spans(
+    text: str, objects: Sequence[ObjectWords], program: Program
+) -> list[tuple[Span | None, Span | None]]:
+    """(object phrase, relation gap) character spans of each reference, None where not found.
+
+    The relation gap is the stretch of text in which the clause's relation words stand.
+    """
+    text = text.lower()
+    target = _description_spans(text, objects, copies_of(objects, program.target))[:1]
+    found: list[list[Span | None]] = []
+    for clause in program.clauses:
+        spans = []
+        for candidates in clause.candidates:
+            options = [
+                s for s in _description_spans(text, objects, candidates) if not any(_overlaps(s, t) for t in target)
+            ]
+            spans.append(options[0] if options else None)
+        found.append(spans)
+    named = target + [s for spans in found for s in spans if s is not None]
+    result: list[tuple[Span | None, Span | None]] = []
+    for spans in found:
+        first = spans[0]
+        gap = None
+        if first is not None:
+            before = [end for _, end in named if end <= first[0]]
+            gap = (max(before, default=0), first[0])
+        result += [(span, gap) for span in spans]
+    return result
+
+
+def phrase_masks(parse: Parse, objects: Sequence[ObjectWords], program: Program) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, n)`` bool masks of each reference's object words and relation words (module doc)."""
+    spans = reference_spans(parse.text, objects, program)
+    words = np.zeros((len(spans), len(parse)), dtype=bool)
+    relation = np.zeros_like(words)
+    lowered = [token.lower() for token in parse.tokens]
+    for r, (span, gap) in enumerate(spans):
+        if span is not None:
+            words[r, _tokens_within(parse, span)] = True
+        if gap is not None:
+            relation[r, [i for i in _tokens_within(parse, gap) if lowered[i] in RELATION_WORDS]] = True
+    return words, relation
+
+
+def phrase_targets(
+    examples: Sequence[tuple[Parse, Sequence[ObjectWords], str]], R: int, L: int
+) -> dict[str, torch.Tensor]:
+    """The batch keys of the phrase supervision term from (parse, objects, program JSON) per
+    example: ``ref_words`` and ``rel_words`` (B, R, L) bool, empty past an example's references
+    and tokens."""
+    ref_words = torch.zeros(len(examples), R, L, dtype=torch.bool)
+    rel_words = torch.zeros_like(ref_words)
+    for b, (parse, objects, program) in enumerate(examples):
+        words, relation = phrase_masks(parse, objects, Program.from_json(program))
+        ref_words[b, : len(words), : len(parse)] = torch.from_numpy(words)
+        rel_words[b, : len(words), : len(parse)] = torch.from_numpy(relation)
+    return {"ref_words": ref_words, "rel_words": rel_words}
