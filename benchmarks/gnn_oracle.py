@@ -5,9 +5,10 @@
 Trains ``ParticleGNN`` on a generated workspace's structured training tasks with the language and
 vision parts replaced by the truth: each reference of the program gets its own context node with
 a one-hot belief on its candidates and a learnt embedding of its relation's name; unused nodes
-are gated off. It then scores the held-out structured test (600 tasks) with the one success
-definition, and counts why particles fail: a relation, or the placement rules (off the table, on
-a reference, on another object). The full model cannot do better than this, so it separates
+are gated off. It then scores the held-out structured test (the first ``--test-limit`` tasks,
+600) with the one success definition, overall and per cell (single / comp / comp*, unambiguous
+and ambiguous), and counts why particles fail: a relation, or the placement rules (off the
+table, on a reference, on another object). The full model cannot do better than this, so it separates
 "the parser and grounding are wrong" from "the GNN cannot place" in minutes (docs/model.md,
 "Where the placement fails"). The GNN's settings are the recipe's (``--recipe``, the CPU
 ``pretrain`` by default: K 16, T 4, D 64, anchored decoder, free-space factor, 100 particles and
@@ -32,6 +33,7 @@ import torch  # noqa: E402
 
 from paragon.configuration_paragon import ParagonConfig  # noqa: E402
 from paragon.data import DataSelection, Example, denormalise, load_selection, reference_targets  # noqa: E402
+from paragon.evaluation import cell_of  # noqa: E402
 from paragon.losses import mixture_nll  # noqa: E402
 from paragon.modeling_paragon import ParticleGNN  # noqa: E402
 from paragon.training import load_recipe  # noqa: E402
@@ -100,6 +102,14 @@ def failure_shares(example: Example, points: np.ndarray) -> dict[str, float]:
     }
 
 
+def by_category(examples: list[Example], scores: list[float]) -> dict[str, float]:
+    """Mean success (%) per ``paragon.evaluation.cell_of`` cell (``comp/unambiguous``, ...)."""
+    groups: dict[str, list[float]] = {}
+    for e, value in zip(examples, scores):
+        groups.setdefault(cell_of(e), []).append(value)
+    return {name: round(100 * float(np.mean(values)), 1) for name, values in sorted(groups.items())}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workspace", type=Path, required=True)
@@ -107,6 +117,7 @@ def main() -> None:
     parser.add_argument("--recipe", default="pretrain", help="the recipe whose GNN settings are the start")
     parser.add_argument("--set", action="append", default=[], help="a ParagonConfig field, NAME=JSON")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--test-limit", type=int, default=600, help="structured test tasks scored (the first by id)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
@@ -115,7 +126,7 @@ def main() -> None:
     config = ParagonConfig(word_dim=EMBED, num_slots=SLOTS, **overrides)
     ws = open_workspace(args.workspace)
     train = load_selection(ws, DataSelection(split="train", limit=20000))
-    test = load_selection(ws, DataSelection(split="test", limit=600))
+    test = load_selection(ws, DataSelection(split="test", limit=args.test_limit))
     gnn, names = ParticleGNN(config), torch.nn.Embedding(len(RELATIONS) + 1, EMBED)
     optimiser = torch.optim.Adam([*gnn.parameters(), *names.parameters()], lr=1e-3)
     rng, steps, started = np.random.default_rng(args.seed), 0, time.perf_counter()
@@ -145,6 +156,7 @@ def main() -> None:
         "train_examples": len(train),
         "test_examples": len(test),
         "success_pct": round(100 * float(np.mean(scores)), 1),
+        "success_by_category_pct": by_category(test, scores),
         "particles_failing_pct": {k: round(100 * float(np.mean([f[k] for f in failures])), 1) for k in failures[0]},
     }
     print(json.dumps(result, indent=2))
