@@ -11,7 +11,8 @@ Per reference r (in ``paragon.data.reference_targets``' order: clause by clause,
 order):
 
 - its object words: the tokens of the first occurrence of its description, singular or plural,
-  that is not the moved object's own description;
+  that is not the moved object's own description and not inside a longer description ("block"
+  in "jenga block");
 - its relation words: the tokens of ``RELATION_WORDS`` between the nearest description that
   ends before the clause's first reference (the moved object's, or another reference's; the
   start of the sentence when there is none) and that reference. Both references of "between
@@ -88,28 +89,31 @@ def reference_spans(
 ) -> list[tuple[Span | None, Span | None]]:
     """(object phrase, relation gap) character spans of each reference, None where not found.
 
-    The relation gap is the stretch of text in which the clause's relation words stand.
+    The relation gap is the stretch of text in which the clause's relation words stand. An
+    occurrence inside a longer description ("block" in "jenga block") is not one.
     """
     text = text.lower()
-    target = _description_spans(text, objects, copies_of(objects, program.target))[:1]
-    found: list[list[Span | None]] = []
-    for clause in program.clauses:
-        spans = []
-        for candidates in clause.candidates:
-            options = [
-                s for s in _description_spans(text, objects, candidates) if not any(_overlaps(s, t) for t in target)
-            ]
-            spans.append(options[0] if options else None)
-        found.append(spans)
-    named = target + [s for spans in found for s in spans if s is not None]
+    slots = [candidates for clause in program.clauses for candidates in clause.candidates]
+    occurrences = [
+        _description_spans(text, objects, members) for members in (copies_of(objects, program.target), *slots)
+    ]
+    every = {span for spans in occurrences for span in spans}
+    inside = {s for s in every if any(o != s and o[0] <= s[0] and s[1] <= o[1] for o in every)}
+    target = [s for s in occurrences[0] if s not in inside][:1]
+    spans = iter(
+        next((s for s in options if s not in inside and not any(_overlaps(s, t) for t in target)), None)
+        for options in occurrences[1:]
+    )
+    found = [[next(spans) for _ in clause.candidates] for clause in program.clauses]
+    named = target + [s for clause_spans in found for s in clause_spans if s is not None]
     result: list[tuple[Span | None, Span | None]] = []
-    for spans in found:
-        first = spans[0]
+    for clause_spans in found:
+        first = clause_spans[0]
         gap = None
         if first is not None:
             before = [end for _, end in named if end <= first[0]]
             gap = (max(before, default=0), first[0])
-        result += [(span, gap) for span in spans]
+        result += [(span, gap) for span in clause_spans]
     return result
 
 

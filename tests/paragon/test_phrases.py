@@ -50,6 +50,23 @@ def test_between_gives_both_references_the_clause_words_and_ambiguity_the_plural
     assert found == [(["bowl"], ["between"]), (["plates"], ["between"])]
 
 
+def test_a_description_inside_a_longer_one_is_not_its_occurrence(nlp):
+    scene = (
+        ObjectWords("block-red-m", "block", "red", "medium"),
+        ObjectWords("jenga-m", "jenga block", "brown", "medium"),
+        ObjectWords("cup-blue-m", "cup", "blue", "medium"),
+    )
+    program = Program(target=2, clauses=(clause("front-right", (1,)), clause("near", (0,))))
+    p = parse("In front and to the right of the jenga block, and beside the block, position the cup.", nlp)
+    objects, relations = phrase_masks(p, scene, program)
+    words = [
+        ([p.tokens[i] for i in np.nonzero(o)[0]], [p.tokens[i] for i in np.nonzero(r)[0]])
+        for o, r in zip(objects, relations)
+    ]
+    assert words == [(["jenga", "block"], ["front", "right"]), (["block"], ["beside"])]
+    assert np.nonzero(objects[1])[0].tolist() == [14]  # the second "block", not the one in "jenga block"
+
+
 def test_a_sentence_without_the_descriptions_gives_empty_masks(nlp):
     program = Program(target=0, clauses=(clause("left", (2,)),))
     assert words_of(nlp, "Shove the cup over there, next to the dish.", program) == [([], [])]
