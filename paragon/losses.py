@@ -131,32 +131,12 @@ def phrase_nll(attn: Tensor, words: Tensor, assign: Tensor) -> Tensor:
     return -(torch.log(mass + 1e-6) * counted).sum() / counted.sum().clamp(min=1)
 
 
-def phrase_exclusion(attn: Tensor, words: Tensor, assign: Tensor) -> Tensor:
-    r"""How much of an unmatched slot's attention falls on any reference's words:
-    :math:`-\frac{1}{|n|}\sum_{n \notin \pi} \log\big(1 - \sum_{l \in \cup_r W_r} a^n_l + \epsilon\big)`
-    over the slots no reference is matched to, in examples whose words were found. Without it the
-    spare slots read copies of a matched slot's phrase, and the relation head, which must call
-    them "none" and the matched one by its relation, sees the same phrase under both labels.
-
-    Shapes:
-        attn (B, N, L), words (B, R, L) bool, assign (B, R) -> () (0 when no slot is spare).
-    """
-    B, N, _ = attn.shape
-    matched = torch.zeros(B, N + 1, dtype=torch.bool, device=attn.device)  # column N: unmatched references
-    matched[torch.arange(B, device=attn.device)[:, None].expand_as(assign), torch.where(assign >= 0, assign, N)] = True
-    named = words.any(dim=1)  # (B, L): every reference's words
-    spare = ~matched[:, :N] & named.any(dim=-1, keepdim=True)  # (B, N)
-    mass = (attn * named[:, None, :]).sum(dim=-1).clamp(max=1.0)  # (B, N)
-    return -(torch.log(1.0 - mass + 1e-6) * spare).sum() / spare.sum().clamp(min=1)
-
-
 def phrase_loss(output: ParagonOutput, batch: dict[str, Tensor], assign: Tensor) -> Tensor:
-    r""":math:`\mathcal{J}_\text{phrase}`: each matched slot reads its reference's words and
-    relation words (:func:`phrase_nll`), each spare slot neither (:func:`phrase_exclusion`)."""
-    total = output.object_attn.new_zeros(())
-    for attn, words in ((output.object_attn, batch["ref_words"]), (output.relation_attn, batch["rel_words"])):
-        total = total + phrase_nll(attn, words, assign) + phrase_exclusion(attn, words, assign)
-    return total
+    r""":math:`\mathcal{J}_\text{phrase}`: each matched slot's object attention reads its
+    reference's words and its relation attention the reference's relation words (:func:`phrase_nll`)."""
+    return phrase_nll(output.object_attn, batch["ref_words"], assign) + phrase_nll(
+        output.relation_attn, batch["rel_words"], assign
+    )
 
 
 def paragon_loss(

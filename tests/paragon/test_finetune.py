@@ -34,7 +34,12 @@ def test_shipped_human_recipe_reads_the_human_split_with_early_stopping() -> Non
     assert (recipe.data.source, recipe.data.split, recipe.data.val_split) == ("human", "train", "val")
     assert recipe.train.eval_every > 0 and recipe.train.patience > 0
     assert recipe.train.freeze == ("gnn", "crop_cnn"), "fine-tuning adapts how instructions are read"
-    assert recipe.model == {"parser_words": True, "relation_adapter": 128, "grounding_position": True}
+    assert recipe.model == {
+        "parser_words": True,
+        "relation_adapter": 128,
+        "grounding_position": True,
+        "phrase_weight": 0.0,  # the parent's phrase term reads the generator's wording, not a person's
+    }
     assert load_recipe("finetune/human.toml") == recipe
 
 

@@ -8,7 +8,6 @@ from paragon.losses import (
     match_references,
     mixture_nll,
     paragon_loss,
-    phrase_exclusion,
     phrase_nll,
     phrase_spread,
     reference_log_belief,
@@ -141,16 +140,6 @@ def test_phrase_nll_is_the_attention_a_matched_slot_leaves_off_its_words():
     assert phrase_nll(attn, words, torch.tensor([[0, 1, -1]])) > phrase_nll(attn, words, assign)  # wrong slots pay
     nothing_found = torch.zeros_like(words)
     assert phrase_nll(attn, nothing_found, assign) == 0
-
-
-def test_phrase_exclusion_charges_spare_slots_for_reading_any_references_words():
-    attn = torch.tensor([[[0.8, 0.1, 0.1], [0.5, 0.5, 0.0], [0.0, 0.0, 1.0]]])  # (1, N=3, L=3)
-    words = torch.tensor([[[True, False, False], [False, True, False]]])  # (1, R=2, L): tokens 0 and 1
-    assign = torch.tensor([[0, -1]])  # slot 0 holds reference 0; slots 1 and 2 are spare
-    expected = -(math.log(1 - 1.0 + 1e-6) + math.log(1 - 0.0 + 1e-6)) / 2  # slot 1 reads both words, slot 2 none
-    assert torch.isclose(phrase_exclusion(attn, words, assign), torch.tensor(expected))
-    assert phrase_exclusion(attn, words, torch.tensor([[0, 1]])) < 1e-5  # slot 2 alone is spare, on token 2
-    assert phrase_exclusion(attn, torch.zeros_like(words), assign) == 0  # no words found: nothing to stay off
 
 
 @pytest.mark.parametrize(
