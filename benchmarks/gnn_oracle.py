@@ -102,7 +102,7 @@ def failure_shares(example: Example, points: np.ndarray) -> dict[str, float]:
     }
 
 
-def by_category(examples: list[Example], scores: list[float]) -> dict[str, float]:
+def by_cell(examples: list[Example], scores: list[float]) -> dict[str, float]:
     """Mean success (%) per ``paragon.evaluation.cell_of`` cell (``comp/unambiguous``, ...)."""
     groups: dict[str, list[float]] = {}
     for e, value in zip(examples, scores):
@@ -156,7 +156,7 @@ def main() -> None:
         "train_examples": len(train),
         "test_examples": len(test),
         "success_pct": round(100 * float(np.mean(scores)), 1),
-        "success_by_category_pct": by_category(test, scores),
+        "success_by_cell_pct": by_cell(test, scores),
         "particles_failing_pct": {k: round(100 * float(np.mean([f[k] for f in failures])), 1) for k in failures[0]},
     }
     print(json.dumps(result, indent=2))
