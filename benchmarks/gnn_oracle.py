@@ -33,7 +33,7 @@ import torch  # noqa: E402
 
 from paragon.configuration_paragon import ParagonConfig  # noqa: E402
 from paragon.data import DataSelection, Example, denormalise, load_selection, reference_targets  # noqa: E402
-from paragon.evaluation import cell_of  # noqa: E402
+from paragon.evaluation import summarise  # noqa: E402
 from paragon.losses import mixture_nll  # noqa: E402
 from paragon.modeling_paragon import ParticleGNN  # noqa: E402
 from paragon.training import load_recipe  # noqa: E402
@@ -102,14 +102,6 @@ def failure_shares(example: Example, points: np.ndarray) -> dict[str, float]:
     }
 
 
-def by_cell(examples: list[Example], scores: list[float]) -> dict[str, float]:
-    """Mean success (%) per ``paragon.evaluation.cell_of`` cell (``comp/unambiguous``, ...)."""
-    groups: dict[str, list[float]] = {}
-    for e, value in zip(examples, scores):
-        groups.setdefault(cell_of(e), []).append(value)
-    return {name: round(100 * float(np.mean(values)), 1) for name, values in sorted(groups.items())}
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workspace", type=Path, required=True)
@@ -156,7 +148,9 @@ def main() -> None:
         "train_examples": len(train),
         "test_examples": len(test),
         "success_pct": round(100 * float(np.mean(scores)), 1),
-        "success_by_cell_pct": by_cell(test, scores),
+        "success_by_cell_pct": {
+            m.group_name: round(100 * m.success, 1) for m in summarise(test, np.array(scores)) if m.group_kind == "cell"
+        },
         "particles_failing_pct": {k: round(100 * float(np.mean([f[k] for f in failures])), 1) for k in failures[0]},
     }
     print(json.dumps(result, indent=2))
