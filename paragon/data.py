@@ -45,7 +45,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from paragon.parsing import batch_parses
+from paragon.parsing import Parse, batch_parses
 from paragon.phrases import ObjectWords, phrase_targets
 from paragon_data.camera import TABLE_TOP_Z, Camera
 from paragon_data.programs import Program
@@ -452,6 +452,15 @@ def read_image(workspace: Workspace, relative: str) -> np.ndarray:
 # Batches
 
 
+def _grammar_words(ex: Example) -> tuple[Parse, tuple[ObjectWords, ...], str] | None:
+    """What ``phrase_targets`` needs of a generator's sentence; None for any other text: the
+    phrase term reads the grammar's wording, and a person's words are not it (docs/model.md,
+    "Phrase supervision"), whichever recipe turns the term on."""
+    if ex.source != "template":
+        return None
+    return ex.parse, ex.task.objects, ex.program
+
+
 def collate(examples: Sequence[Example], device: torch.device | str | None = None) -> dict[str, torch.Tensor]:
     """Pad ``examples`` into one batch, as ``docs/model-interface.md`` specifies.
 
@@ -502,7 +511,7 @@ def collate(examples: Sequence[Example], device: torch.device | str | None = Non
         **reference_targets([ex.program for ex in examples], objects),
     }
     R = batch["ref_candidates"].shape[1]
-    batch.update(phrase_targets([(ex.parse, ex.task.objects, ex.program) for ex in examples], R, length))
+    batch.update(phrase_targets([_grammar_words(ex) for ex in examples], R, length))
     if all(ex.obj_feat is not None for ex in examples):
         dv = examples[0].obj_feat.shape[-1]
         obj_feat = torch.zeros(b, objects, dv)

@@ -141,14 +141,17 @@ def _example_masks(parse: Parse, objects: tuple[ObjectWords, ...], program: str)
 
 
 def phrase_targets(
-    examples: Sequence[tuple[Parse, tuple[ObjectWords, ...], str]], R: int, L: int
+    examples: Sequence[tuple[Parse, tuple[ObjectWords, ...], str] | None], R: int, L: int
 ) -> dict[str, torch.Tensor]:
     """The batch keys of the phrase supervision term from (parse, objects, program JSON) per
     example: ``ref_words`` and ``rel_words`` (B, R, L) bool, empty past an example's references
-    and tokens."""
+    and tokens, and all empty for an example given as None (text not in the grammar's words)."""
     ref_words = torch.zeros(len(examples), R, L, dtype=torch.bool)
     rel_words = torch.zeros_like(ref_words)
-    for b, (parse, objects, program) in enumerate(examples):
+    for b, example in enumerate(examples):
+        if example is None:
+            continue
+        parse, objects, program = example
         words, relation = _example_masks(parse, objects, program)
         ref_words[b, : len(words), : len(parse)] = torch.from_numpy(words)
         rel_words[b, : len(words), : len(parse)] = torch.from_numpy(relation)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -135,6 +136,18 @@ def test_collate_pads_and_masks(ws: Workspace, config: ParagonConfig) -> None:
     featured = collate(examples)
     assert "obj_crops" not in featured and featured["obj_feat"].shape == (b, n_obj, 7)
     assert featured["obj_feat"][~featured["obj_mask"]].abs().sum() == 0
+
+
+def test_only_the_generators_sentences_get_phrase_targets(ws: Workspace, config: ParagonConfig) -> None:
+    """The phrase term reads the grammar's wording: a person's sentence gets no phrase words,
+    even word for word the template's, whatever recipe turns the term on."""
+    template = load_examples(ws, split="train")[:3]
+    attach_features(template, ws, Encoders(config), "template-train")
+    human = [dataclasses.replace(ex, source="human") for ex in template]
+    batch = collate(template + human)
+    assert batch["ref_words"][:3].any(-1).any(-1).all() and batch["rel_words"][:3].any(-1).any(-1).all()
+    assert not batch["ref_words"][3:].any() and not batch["rel_words"][3:].any()
+    assert torch.equal(batch["ref_candidates"][:3], batch["ref_candidates"][3:]), "the program terms stay"
 
 
 def test_feature_cache_hits_then_invalidates_on_a_new_encoder_id(tmp_path: Path) -> None:

@@ -38,7 +38,6 @@ def test_shipped_human_recipe_reads_the_human_split_with_early_stopping() -> Non
         "parser_words": True,
         "relation_adapter": 128,
         "grounding_position": True,
-        "phrase_weight": 0.0,  # the parent's phrase term reads the generator's wording, not a person's
     }
     assert load_recipe("finetune/human.toml") == recipe
 
