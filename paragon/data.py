@@ -48,6 +48,7 @@ import torch
 from paragon.parsing import Parse, batch_parses
 from paragon.phrases import ObjectWords, phrase_targets
 from paragon_data.camera import TABLE_TOP_Z, Camera
+from paragon_data.instructions import SOURCE as TEMPLATE_SOURCE
 from paragon_data.programs import Program
 from paragon_data.relations import RELATIONS, Frame, Layout
 from paragon_data.workspace import Workspace, table_exists
@@ -456,7 +457,7 @@ def _grammar_words(ex: Example) -> tuple[Parse, tuple[ObjectWords, ...], str] | 
     """What ``phrase_targets`` needs of a generator's sentence; None for any other text: the
     phrase term reads the grammar's wording, and a person's words are not it (docs/model.md,
     "Phrase supervision"), whichever recipe turns the term on."""
-    if ex.source != "template":
+    if ex.source != TEMPLATE_SOURCE:
         return None
     return ex.parse, ex.task.objects, ex.program
 
