@@ -46,9 +46,10 @@ import pandas as pd
 import torch
 
 from paragon.parsing import Parse, batch_parses
-from paragon.phrases import ObjectWords, phrase_targets
+from paragon.phrases import phrase_targets
 from paragon_data.camera import TABLE_TOP_Z, Camera
 from paragon_data.instructions import SOURCE as TEMPLATE_SOURCE
+from paragon_data.instructions import ObjectWords
 from paragon_data.programs import Program
 from paragon_data.relations import RELATIONS, Frame, Layout
 from paragon_data.workspace import Workspace, table_exists

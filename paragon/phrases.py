@@ -25,7 +25,6 @@ description the scene does not allow) gets empty masks, and the term skips it.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
 from functools import lru_cache
 from typing import Sequence
 
@@ -33,7 +32,7 @@ import numpy as np
 import torch
 
 from paragon.parsing import Parse
-from paragon_data.instructions import RELATION_PHRASES, copies_of, describe
+from paragon_data.instructions import RELATION_PHRASES, ObjectWords, copies_of, describe
 from paragon_data.programs import Program
 
 # The words of the relation phrasings that say where ("left", "front", "beside"), not the
@@ -45,16 +44,6 @@ RELATION_WORDS = (
 )
 
 Span = tuple[int, int]  # characters [start, end) of the text
-
-
-@dataclass(frozen=True)
-class ObjectWords:
-    """An object as ``paragon_data.instructions`` describes it (its ``ObjectLike``)."""
-
-    catalog_id: str
-    kind: str
-    colour: str
-    size: str
 
 
 def _occurrences(text: str, phrase: str) -> list[Span]:

@@ -49,7 +49,15 @@ from paragon_data.catalog import colour as palette_colour
 from paragon_data.catalog import kind_synonyms
 from paragon_data.config import CrowdConfig
 from paragon_data.hits import INPUT_NAME, load_manifest
-from paragon_data.instructions import RELATION_PHRASES, copies_of, describe, indefinite_article, join_phrases, plural
+from paragon_data.instructions import (
+    RELATION_PHRASES,
+    ObjectWords,
+    copies_of,
+    describe,
+    indefinite_article,
+    join_phrases,
+    plural,
+)
 from paragon_data.mturk_format import (
     TASK_ANSWERS,
     format_rate,
@@ -263,13 +271,9 @@ def make_personas(config: CrowdConfig) -> list[Persona]:
 
 
 @dataclass(frozen=True)
-class SceneObject:
+class SceneObject(ObjectWords):
     """An object as ``instructions`` reads it, plus where it stands in the viewer's frame."""
 
-    catalog_id: str
-    kind: str
-    colour: str
-    size: str
     right: float  # metres along the viewer's rightward axis
     away: float  # metres away from the viewer
 

@@ -118,6 +118,17 @@ class ObjectLike(Protocol):
 
 
 @dataclass(frozen=True)
+class ObjectWords:
+    """An ``ObjectLike`` as the ``objects`` table stores it: for code that reads a scene back
+    from the workspace instead of from the catalog (the simulated crowd, the phrase targets)."""
+
+    catalog_id: str
+    kind: str
+    colour: str
+    size: str
+
+
+@dataclass(frozen=True)
 class Description:
     """The words naming a set of objects, without article.
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from paragon.parsing import parse
-from paragon.phrases import ObjectWords, phrase_masks, phrase_targets
-from paragon_data.instructions import synthesize
+from paragon.phrases import phrase_masks, phrase_targets
+from paragon_data.instructions import ObjectWords, synthesize
 from paragon_data.programs import Clause, Program
 
 SCENE = (
