@@ -32,9 +32,16 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from paragon.configuration_paragon import ParagonConfig  # noqa: E402
-from paragon.data import DataSelection, Example, denormalise, load_selection, reference_targets  # noqa: E402
+from paragon.data import (  # noqa: E402
+    DataSelection,
+    Example,
+    denormalise,
+    factor_targets,
+    load_selection,
+    reference_targets,
+)
 from paragon.evaluation import summarise  # noqa: E402
-from paragon.losses import mixture_nll  # noqa: E402
+from paragon.losses import factor_bce, mixture_nll  # noqa: E402
 from paragon.modeling_paragon import ParticleGNN  # noqa: E402
 from paragon.training import load_recipe  # noqa: E402
 from paragon_data.programs import Program, clause_margins, success  # noqa: E402
@@ -47,7 +54,7 @@ EMBED = 64  # the relation names' embedding width (stands in for word_dim)
 GNN_FIELDS = (
     "num_particles", "eval_particles", "gnn_iters", "particle_dim", "particle_init_std", "anchored_decoder",
     "scene_observation", "free_space", "free_space_temperature", "free_space_eval_temperature",
-    "free_space_sampling", "alpha_train", "alpha_eval", "sigma",
+    "free_space_sampling", "alpha_train", "alpha_eval", "sigma", "relation_factor", "relation_factor_weight",
     "particles", "resampling",
 )  # fmt: skip
 
@@ -84,6 +91,16 @@ def run_gnn(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, alpha: float) 
         names(b["relation"]), b["belief"], b["pos"], b["box"], b["mask"], alpha,
         slot_weight=b["gate"], subject_belief=b["subject"], obj_radius=b["radius"], bounds=b["bounds"],
     )  # fmt: skip
+
+
+def oracle_factor_loss(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, examples: list[Example]) -> torch.Tensor:
+    """The relation factor's term with the oracle's slots: reference r sits in node r."""
+    t = {k: v[:, :SLOTS] for k, v in factor_targets(examples, SLOTS).items()}  # (B, R <= SLOTS, ...)
+    B, R, P, _ = t["factor_offsets"].shape
+    offsets = t["factor_offsets"].reshape(B, 1, R * P, 2).expand(-1, SLOTS, -1, -1)
+    logits = gnn.relation.logits(offsets, names(b["relation"])).reshape(B, SLOTS, R, P)  # (B, N, R, P)
+    assign = torch.arange(R).expand(B, R).masked_fill(~b["gate"][:, :R].bool(), -1)  # (B, R)
+    return factor_bce(logits, t["factor_labels"], t["factor_mask"], assign)
 
 
 def failure_shares(example: Example, points: np.ndarray) -> dict[str, float]:
@@ -123,9 +140,12 @@ def main() -> None:
     optimiser = torch.optim.Adam([*gnn.parameters(), *names.parameters()], lr=1e-3)
     rng, steps, started = np.random.default_rng(args.seed), 0, time.perf_counter()
     while time.perf_counter() - started < args.minutes * 60:
-        b = oracle_batch([train[i] for i in rng.choice(len(train), 32, replace=False)])
+        chosen = [train[i] for i in rng.choice(len(train), 32, replace=False)]
+        b = oracle_batch(chosen)
         particles, log_w = run_gnn(gnn, names, b, config.alpha_train)
         loss = mixture_nll(particles, log_w, b["target"], config.sigma).mean()
+        if config.relation_factor_weight:
+            loss = loss + config.relation_factor_weight * oracle_factor_loss(gnn, names, b, chosen)
         optimiser.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(gnn.parameters(), 1.0)

@@ -12,6 +12,12 @@ the model once in eval mode and reports, per category (single / comp / comp*):
 - ``relation``: the slot holding a reference names that reference's relation with the relation
   head (needs ``relation_supervision``): whether the relation phrase the GNN reads in that slot
   is the right one, the binding of relation words to object words;
+- ``relation_class``: the same with the head's "none" class left out (which relation the slot
+  reads, whether or not its gate is open);
+- ``holder_gate``: the mean gate ``1 - p(none)`` of the slots holding a reference, and
+  ``spare_gate_open``: the share of the other slots whose gate is above 0.5 (both with
+  ``relation_supervision``): a closed gate silences a reference, an open spare slot adds a
+  relation the instruction does not have (docs/model.md, "Slot gating");
 - ``object_words`` and ``relation_words``: the share of the holding slot's object attention on
   the reference's own words, and of its relation attention on that reference's relation words
   (``paragon.phrases``; mean over the references whose words were found): whether the slot
@@ -60,6 +66,8 @@ def reading_facts(checkpoint: Checkpoint, examples: list[Example], batch_size: i
         subject = out.subject_belief.argmax(-1) == batch["subject_index"]  # (B,)
         top = out.object_belief.argmax(-1)  # (B, N): each slot's most believed object
         named = None if out.relation_logits is None else out.relation_logits.argmax(-1)  # (B, N)
+        named_class = None if out.relation_logits is None else out.relation_logits[..., :-1].argmax(-1)  # (B, N)
+        gate = None if out.relation_logits is None else 1 - torch.softmax(out.relation_logits, -1)[..., -1]  # (B, N)
         for i, ex in enumerate(chunk):
             candidates = batch["ref_candidates"][i]  # (R, O)
             refs = [r for r in range(candidates.shape[0]) if candidates[r].any()]
@@ -73,6 +81,13 @@ def reading_facts(checkpoint: Checkpoint, examples: list[Example], batch_size: i
                     "relations": None
                     if named is None
                     else [bool(named[i, n] == batch["ref_relation"][i, r]) for r, n in zip(refs, holder)],
+                    "relation_classes": None
+                    if named is None
+                    else [bool(named_class[i, n] == batch["ref_relation"][i, r]) for r, n in zip(refs, holder)],
+                    "holder_gates": None if gate is None else [float(gate[i, n]) for n in holder],
+                    "spare_gates": None
+                    if gate is None
+                    else [float(gate[i, n]) for n in range(gate.shape[1]) if n not in holder],
                     "object_words": [share(out.object_attn[i, n], words[r]) for r, n in zip(refs, holder)],
                     "relation_words": [share(out.relation_attn[i, n], relation_words[r]) for r, n in zip(refs, holder)],
                 }
@@ -107,6 +122,15 @@ def summary(facts: list[dict], success: np.ndarray) -> dict[str, dict]:
             "relation": None
             if chosen[0]["relations"] is None
             else np.mean([r for f in chosen for r in f["relations"]]),
+            "relation_class": None
+            if chosen[0]["relations"] is None
+            else np.mean([r for f in chosen for r in f["relation_classes"]]),
+            "holder_gate": None
+            if chosen[0]["holder_gates"] is None
+            else mean_of([g for f in chosen for g in f["holder_gates"]]),
+            "spare_gate_open": None
+            if chosen[0]["spare_gates"] is None
+            else mean_of([float(g > 0.5) for f in chosen for g in f["spare_gates"]]),
             "object_words": mean_of([v for f in chosen for v in f["object_words"]]),
             "relation_words": mean_of([v for f in chosen for v in f["relation_words"]]),
             "success": success[idx].mean(),

@@ -69,6 +69,7 @@ class ParagonConfig:
     anchored_decoder: bool = False
     scene_observation: bool = False
     free_space: bool = False
+    relation_factor: bool = False  # a learnt pairwise factor on each reference's offset reweighs the placements
     free_space_temperature: float = 0.005  # m: the softness of the free-space factor's edges
     free_space_eval_temperature: float = 0.0  # m, in eval mode; 0: free_space_temperature
     free_space_sampling: float = 0.0  # eval: std (normalised) of the kernel placements are drawn from; 0: off
@@ -82,6 +83,7 @@ class ParagonConfig:
     relation_weight: float = 1.0
     phrase_spread_weight: float = 0.0  # the object phrases' tree spread J_spread (0: off; ours)
     phrase_weight: float = 0.0  # the template phrases' supervision J_phrase (0: off; ours)
+    relation_factor_weight: float = 0.0  # the relation factor taught the relations' geometry J_factor (0: off; ours)
 
     # Ablation switches (paper, Table "Ablation Study") and the optional supervision terms, all
     # read from the task's program: the subject's cross-entropy (paper), and the reference
@@ -134,6 +136,7 @@ class ParagonConfig:
             "relation_weight",
             "phrase_spread_weight",
             "phrase_weight",
+            "relation_factor_weight",
         )
         for name in ("particle_init_std", *weights, "logit_scale_init"):
             if getattr(self, name) < 0:
@@ -151,6 +154,8 @@ class ParagonConfig:
             raise ValueError(f"free_space_sampling must be >= 0, got {self.free_space_sampling}")
         if self.free_space_sampling and not self.free_space:
             raise ValueError("free_space_sampling weighs placements by the free-space factor: set free_space = true")
+        if self.relation_factor_weight and not self.relation_factor:
+            raise ValueError("relation_factor_weight supervises the relation factor: set relation_factor = true")
         if self.logit_scale_max < self.logit_scale_init:
             raise ValueError("logit_scale_max must be >= logit_scale_init")
 

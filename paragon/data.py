@@ -51,7 +51,7 @@ from paragon_data.camera import TABLE_TOP_Z, Camera
 from paragon_data.instructions import SOURCE as TEMPLATE_SOURCE
 from paragon_data.instructions import ObjectWords
 from paragon_data.programs import Program
-from paragon_data.relations import RELATIONS, Frame, Layout
+from paragon_data.relations import RELATIONS, Frame, Layout, arity, pair_margin
 from paragon_data.workspace import Workspace, table_exists
 
 HUMAN_VIEW = "human_instructions"  # ingest's approved instructions written by people, with their split
@@ -514,6 +514,7 @@ def collate(examples: Sequence[Example], device: torch.device | str | None = Non
     }
     R = batch["ref_candidates"].shape[1]
     batch.update(phrase_targets([_grammar_words(ex) for ex in examples], R, length))
+    batch.update(factor_targets(examples, R))
     if all(ex.obj_feat is not None for ex in examples):
         dv = examples[0].obj_feat.shape[-1]
         obj_feat = torch.zeros(b, objects, dv)
@@ -553,6 +554,43 @@ def reference_targets(programs: Sequence[str], n_objects: int) -> dict[str, torc
             candidates[b, r, list(objects)] = True
             relation[b, r] = rel
     return {"ref_candidates": candidates, "ref_relation": relation}
+
+
+FACTOR_POINTS = 32  # points per reference at which the relation factor is supervised
+FACTOR_RADIUS = 0.55  # m around the reference: past the relations' 0.4 m reach, so "too far" is seen too
+
+
+def factor_targets(examples: Sequence[Example], n_refs: int) -> dict[str, torch.Tensor]:
+    """Where the relation factor learns each relation's shape (docs/model.md, "Relation factor"):
+    for every one-object reference of the program, ``FACTOR_POINTS`` points drawn uniformly in a
+    disc of ``FACTOR_RADIUS`` around one of its candidate objects, labelled by the relation module
+    (``paragon_data.relations.pair_margin``, the definition success uses). The draws are seeded
+    by the instruction id, so a batch is the same every time it is built. "between" (two
+    objects) is left out: one slot's factor sees one object.
+
+    - ``factor_offsets`` (B, R, P, 2): each point minus the chosen candidate, normalised units;
+    - ``factor_labels`` (B, R, P): 1 where the relation holds;
+    - ``factor_mask`` (B, R) bool: the references that carry points.
+    """
+    B, P = len(examples), FACTOR_POINTS
+    offsets, labels = torch.zeros(B, n_refs, P, 2), torch.zeros(B, n_refs, P)
+    mask = torch.zeros(B, n_refs, dtype=torch.bool)
+    for b, ex in enumerate(examples):
+        program, layout = Program.from_json(ex.program), ex.layout
+        rng = np.random.default_rng(int.from_bytes(hashlib.sha1(ex.instruction_id.encode()).digest()[:8], "little"))
+        target_radius = float(layout.radii[program.target])
+        refs = [(clause.relation, c) for clause in program.clauses for c in clause.candidates]
+        for r, (relation, candidates) in enumerate(refs):
+            if arity(relation) != 1:
+                continue
+            c = int(rng.choice(sorted(candidates)))
+            centre = layout.centres[c]
+            angle, radius = rng.uniform(0, 2 * np.pi, P), FACTOR_RADIUS * np.sqrt(rng.uniform(0, 1, P))
+            points = centre + np.stack([np.cos(angle), np.sin(angle)], axis=-1) * radius[:, None]  # (P, 2)
+            holds = pair_margin(relation, points, centre, float(layout.radii[c]), target_radius, layout.frame) > 0
+            offsets[b, r] = torch.as_tensor(normalise(points, ex.bounds) - normalise(centre, ex.bounds))
+            labels[b, r], mask[b, r] = torch.as_tensor(holds, dtype=torch.float32), True
+    return {"factor_offsets": offsets, "factor_labels": labels, "factor_mask": mask}
 
 
 def selection_json(selection: DataSelection) -> str:

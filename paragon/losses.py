@@ -4,7 +4,7 @@ r"""The training objective (paper, "End-to-end Training").
     \mathcal{J} = \underbrace{-\log \sum_k w^*_k \exp\big(-\|x^*_k - \bar x\|^2 / 2\sigma^2\big)}_{\text{nll}}
         + \lambda\,\mathcal{J}_s \;[+\; \mu\,\mathrm{CE}(b_\text{subj}, m_\text{subj})]
         \;[+\; \nu\,\mathcal{J}_\text{ref} + \rho\,\mathcal{J}_\text{rel} + \kappa\,\mathcal{J}_\text{spread}
-        + \eta\,\mathcal{J}_\text{phrase}]
+        + \eta\,\mathcal{J}_\text{phrase} + \zeta\,\mathcal{J}_\text{factor}]
 
 averaged over the batch, with sigma = 0.12 in normalised coordinates (0.06 of the workspace
 size). The Gaussian's normalising constant is left out: it does not depend on the parameters.
@@ -139,14 +139,32 @@ def phrase_loss(output: ParagonOutput, batch: dict[str, Tensor], assign: Tensor)
     )
 
 
+def factor_bce(factor_logits: Tensor, labels: Tensor, mask: Tensor, assign: Tensor) -> Tensor:
+    r""":math:`\mathcal{J}_\text{factor}`: the relation factor of each matched slot, at its
+    reference's sampled points, against whether the reference's relation holds there (binary
+    cross-entropy; ``paragon.data.factor_targets``). It teaches the factor the relations'
+    geometry directly instead of through the particle weights alone (docs/model.md, "Relation
+    factor").
+
+    Shapes:
+        factor_logits (B, N, R, P), labels (B, R, P), mask (B, R) bool, assign (B, R) -> ()
+        (0 when nothing is matched).
+    """
+    b, r = torch.nonzero((assign >= 0) & mask, as_tuple=True)
+    if len(b) == 0:
+        return factor_logits.sum() * 0.0
+    logits = factor_logits[b, assign[b, r], r]  # (M, P)
+    return F.binary_cross_entropy_with_logits(logits, labels[b, r])
+
+
 def paragon_loss(
     output: ParagonOutput, batch: dict[str, Tensor], config: ParagonConfig
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """The scalar loss to back-propagate and its detached parts (``nll``, ``recovery``, and
-    ``subject`` / ``reference`` / ``relation`` / ``spread`` / ``phrase`` with
+    ``subject`` / ``reference`` / ``relation`` / ``spread`` / ``phrase`` / ``factor`` with
     ``config.subject_supervision`` / ``reference_supervision`` / ``relation_supervision`` /
-    ``phrase_spread_weight`` / ``phrase_weight`` (the last two with soft parsing); ``loss`` is
-    the total)."""
+    ``phrase_spread_weight`` / ``phrase_weight`` (these two with soft parsing) /
+    ``relation_factor_weight``; ``loss`` is the total)."""
     nll = mixture_nll(output.particles, output.log_weights, batch["target_pos"], config.sigma).mean()
     recovery = output.recovery_loss.mean()
     loss = nll + config.recovery_weight * recovery
@@ -157,7 +175,8 @@ def paragon_loss(
         parts["subject"] = subject
     spread_term = config.phrase_spread_weight > 0 and config.soft_parsing
     phrase_term = config.phrase_weight > 0 and config.soft_parsing
-    if config.reference_supervision or config.relation_supervision or spread_term or phrase_term:
+    factor_term = config.relation_factor_weight > 0 and output.factor_logits is not None
+    if config.reference_supervision or config.relation_supervision or spread_term or phrase_term or factor_term:
         log_belief = reference_log_belief(output.object_logits, batch["ref_candidates"])
         assign = match_references(log_belief, batch["ref_candidates"])
     if config.reference_supervision:
@@ -176,5 +195,9 @@ def paragon_loss(
         phrase = phrase_loss(output, batch, assign)
         loss = loss + config.phrase_weight * phrase
         parts["phrase"] = phrase
+    if factor_term:
+        factor = factor_bce(output.factor_logits, batch["factor_labels"], batch["factor_mask"], assign)
+        loss = loss + config.relation_factor_weight * factor
+        parts["factor"] = factor
     parts["loss"] = loss
     return loss, {name: value.detach() for name, value in parts.items()}

@@ -63,6 +63,7 @@ class ParagonOutput:
     object_logits: Tensor  # (B, N, O) likewise, for each object phrase
     relation_logits: Tensor | None  # (B, N, C + 1) relation classes of each relation phrase (+ none)
     recovery_loss: Tensor  # (B,)
+    factor_logits: Tensor | None = None  # (B, N, R, P) the relation factor at the batch's factor_offsets
 
 
 # --------------------------------------------------------------------------------------------
@@ -483,6 +484,42 @@ def soft_resample(log_w: Tensor, alpha: float, generator: torch.Generator | None
     return ancestors, torch.log_softmax(new_log_w, dim=-1)
 
 
+class RelationFactor(nn.Module):
+    r"""The pairwise factor between the target and each context node, on their geometry: how
+    well placement :math:`x_k` stands in relation :math:`r_n` to the object :math:`y_{n,k}` that
+    particle k observes in node n (docs/model.md, "Relation factor"; ours):
+
+    .. math::
+        \log \psi_k = \textstyle\sum_n g_n\, \log\sigma(s_{n,k}), \qquad
+        s_{n,k} = w^\top \mathrm{ReLU}\big(W_2\, \mathrm{ReLU}(W_d d_{n,k} + W_r \mathrm{LN}(r_n))\big)
+
+    with :math:`d_{n,k} = [x_k - y_{n,k},\; \lVert x_k - y_{n,k}\rVert]` (normalised
+    coordinates) and :math:`g_n` the slot gate. A composition
+    ("left of the mug and in front of the bowl") is then a product of one soft indicator per
+    relation, which the particle weights carry; the GNN's latent score has to learn that
+    intersection through its messages. The placements are detached: the factor reweighs, it
+    does not move particles. It is trained through the placement likelihood alone.
+
+    Shapes:
+        x (B, K, 2), seen (B, N, K, 2), relation_emb (B, N, Dw), gate (B, N) -> (B, K).
+    """
+
+    def __init__(self, word_dim: int, dim: int):
+        super().__init__()
+        self.offset = nn.Linear(3, dim)
+        self.relation = nn.Sequential(nn.LayerNorm(word_dim), nn.Linear(word_dim, dim, bias=False))
+        self.out = nn.Sequential(nn.ReLU(), nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 1))
+
+    def logits(self, offsets: Tensor, relation_emb: Tensor) -> Tensor:
+        """s (B, N, P) for offsets (B, N, P, 2) of P points from node n's object, relations (B, N, Dw)."""
+        d = torch.cat([offsets, offsets.norm(dim=-1, keepdim=True)], dim=-1)  # (B, N, P, 3)
+        return self.out(self.offset(d) + self.relation(relation_emb)[:, :, None]).squeeze(-1)
+
+    def forward(self, x: Tensor, seen: Tensor, relation_emb: Tensor, gate: Tensor) -> Tensor:
+        s = self.logits(x.detach()[:, None] - seen, relation_emb)  # (B, N, K)
+        return (F.logsigmoid(s) * gate[..., None]).sum(dim=1)  # (B, K)
+
+
 SCENE_FEATURES = 9  # per (particle, object): placement 2, offset 2, object size 2, subject belief 1, subject size 2
 
 
@@ -563,6 +600,7 @@ class ParticleGNN(nn.Module):
         self.score_h, self.score_o, self.score_out = nn.Linear(D, D), nn.Linear(D, D, bias=False), nn.Linear(D, 1)
         self.decoder = nn.Linear(D, 2)
         self.scene = mlp(SCENE_FEATURES, D, D) if config.scene_observation else None
+        self.relation = RelationFactor(config.word_dim, D) if config.relation_factor else None
         self.free_space_taus = (
             (config.free_space_temperature, config.free_space_eval_temperature or config.free_space_temperature)
             if config.free_space
@@ -642,7 +680,12 @@ class ParticleGNN(nn.Module):
         return on_objects + F.logsigmoid(inside / tau)
 
     def sample_free_space(
-        self, particles: Tensor, log_w: Tensor, phi: Callable[[Tensor], Tensor], generator: torch.Generator | None
+        self,
+        particles: Tensor,
+        log_w: Tensor,
+        seen: Tensor,
+        phi: Callable[[Tensor, Tensor], Tensor],
+        generator: torch.Generator | None,
     ) -> tuple[Tensor, Tensor]:
         r"""At evaluation, K placements importance-sampled from the particles' kernel mixture
         restricted to free space (docs/model.md, "Free-space sampling"):
@@ -651,20 +694,22 @@ class ParticleGNN(nn.Module):
             \tilde x_j \sim \textstyle\sum_k w_k\, \mathcal{N}(x_k, s^2 I), \qquad
             \tilde w_j \propto \exp \phi(\tilde x_j)
 
-        with :math:`s` ``free_space_sampling`` and :math:`\phi` the free-space factor. The mixture
-        is the proposal, so the factor alone is each draw's importance weight. The decoded
-        particles only reweigh: a mode that sits on an object keeps its weight there, whereas
-        draws around it reach the free space beside it.
+        with :math:`s` ``free_space_sampling`` and :math:`\phi` the target's factors (free space,
+        and with ``relation_factor`` the relations to the references that draw j's particle
+        observed). The mixture is the proposal, so the factors alone are each draw's importance
+        weight. The decoded particles only reweigh: a mode that sits on an object keeps its weight
+        there, whereas draws around it reach the free space beside it.
 
         Shapes:
-            particles (B, K, 2), log_w (B, K), phi maps (B, K, 2) -> (B, K) -> ((B, K, 2), (B, K)).
+            particles (B, K, 2), log_w (B, K), seen (B, N, K, 2), phi maps ((B, K, 2), (B, N, K, 2))
+            -> (B, K) -> ((B, K, 2), (B, K)).
         """
         B, K, _ = particles.shape
         picks = torch.multinomial(log_w.exp(), K, replacement=True, generator=generator)  # (B, K)
         centre = particles.gather(1, picks[..., None].expand(B, K, 2))  # (B, K, 2)
         noise = torch.randn(B, K, 2, generator=generator, device=particles.device, dtype=particles.dtype)
         x = (centre + self.sampling_std * noise).clamp(-0.999, 0.999)  # (B, K, 2) in the square
-        return x, torch.log_softmax(phi(x), dim=-1)
+        return x, torch.log_softmax(phi(x, gather_particles(seen, picks)), dim=-1)
 
     def decode(self, h_target: Tensor, anchor: Tensor) -> Tensor:
         """Placements (B, K, 2) in the normalised square from the target's particles (B, K, D)."""
@@ -757,26 +802,33 @@ class ParticleGNN(nn.Module):
             log_w = torch.log_softmax(log_w + score[:, 0], dim=-1)  # (B, K)
             if self.resampling and K > 1:
                 ancestors, log_w = soft_resample(log_w, alpha, generator)  # (B, K)
-                h, upd_obs, score_obs = (gather_particles(x, ancestors) for x in (h, upd_obs, score_obs))
+                h, upd_obs, score_obs, seen = (gather_particles(x, ancestors) for x in (h, upd_obs, score_obs, seen))
                 anchor = anchor.gather(1, ancestors[..., None].expand(-1, -1, 2))
         particles = self.decode(h[:, 0], anchor)  # (B, K, 2)
-        if self.free_space_taus is not None:
-            if obj_radius is None or bounds is None or subject_belief is None:
-                raise ValueError(
-                    "free_space needs subject_belief (B, O), and obj_radius (B, O) and bounds (B, 4) from the batch"
-                )
+        if self.free_space_taus is not None and (obj_radius is None or bounds is None or subject_belief is None):
+            raise ValueError(
+                "free_space needs subject_belief (B, O), and obj_radius (B, O) and bounds (B, 4) from the batch"
+            )
 
-            def phi(x: Tensor) -> Tensor:
-                return self.free_space(x, obj_pos, obj_radius, obj_mask.float(), subject, bounds)  # (B, K)
+        def phi(x: Tensor, seen: Tensor) -> Tensor:
+            """The target's factors (B, K) at placements x (B, K, 2) whose references stand at seen (B, N, K, 2)."""
+            out = x.new_zeros(x.shape[:2])
+            if self.free_space_taus is not None:
+                out = out + self.free_space(x, obj_pos, obj_radius, obj_mask.float(), subject, bounds)
+            if self.relation is not None:
+                out = out + self.relation(x, seen, relation_emb, gate)
+            return out
 
-            log_w = torch.log_softmax(log_w + phi(particles), dim=-1)
+        if self.free_space_taus is not None or self.relation is not None:
+            log_w = torch.log_softmax(log_w + phi(particles, seen), dim=-1)
             if self.sampling_std and not self.training:
-                particles, log_w = self.sample_free_space(particles, log_w, phi, generator)
+                particles, log_w = self.sample_free_space(particles, log_w, seen, phi, generator)
         return particles, log_w
 
 
 def gather_particles(x: Tensor, ancestors: Tensor) -> Tensor:
-    """Particles ``x`` (B, V, K, D) reindexed by ``ancestors`` (B, K), the same for every node."""
+    """Particles ``x`` (B, V, K, D) reindexed by ``ancestors`` (B, K), the same for every node
+    (V may be any node count, D any feature width)."""
     B, V, K, D = x.shape
     return x.gather(2, ancestors[:, None, :, None].expand(B, V, K, D))
 
@@ -854,6 +906,11 @@ class ParagonModel(nn.Module):
             obj_radius=batch.get("obj_radius"),
             bounds=batch.get("bounds"),
         )
+        factor_logits = None
+        if self.gnn.relation is not None and "factor_offsets" in batch:
+            B, R, P, _ = batch["factor_offsets"].shape
+            offsets = batch["factor_offsets"].reshape(B, 1, R * P, 2).expand(-1, relations.shape[1], -1, -1)
+            factor_logits = self.gnn.relation.logits(offsets, relations).reshape(B, -1, R, P)  # (B, N, R, P)
         return ParagonOutput(
             particles=particles,
             log_weights=log_weights,
@@ -866,4 +923,5 @@ class ParagonModel(nn.Module):
             object_logits=logits[:, 1:],
             relation_logits=relation_logits,
             recovery_loss=t.recovery_loss,
+            factor_logits=factor_logits,
         )

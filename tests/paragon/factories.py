@@ -100,6 +100,9 @@ def collate(examples: list[dict]) -> dict[str, torch.Tensor]:
         ref_relation=torch.tensor([[b % 10] for b in range(B)]),  # (B, 1) a relation index each
         ref_words=torch.arange(L).expand(B, 1, L) == 1,  # (B, 1, L): token 1 names the reference
         rel_words=torch.arange(L).expand(B, 1, L) == 2,  # (B, 1, L): token 2 its relation
+        factor_offsets=torch.linspace(-0.5, 0.5, 2 * 6).reshape(1, 1, 6, 2).expand(B, 1, 6, 2),  # (B, 1, P, 2)
+        factor_labels=(torch.arange(6) % 2).float().expand(B, 1, 6),  # (B, 1, P): every other point holds
+        factor_mask=torch.ones(B, 1, dtype=torch.bool),
     )
     return batch
 

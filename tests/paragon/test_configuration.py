@@ -33,6 +33,8 @@ def test_defaults_are_the_papers_numbers():
         {"free_space_sampling": 0.05},
         {"relation_adapter": -1},
         {"relation_adapter": 1.5},
+        {"relation_factor_weight": 1.0},  # supervises a factor that is off
+        {"relation_factor": True, "relation_factor_weight": -1.0},
     ],
 )
 def test_invalid_values_are_rejected(changes):

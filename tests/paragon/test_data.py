@@ -11,10 +11,19 @@ import torch
 
 from paragon.cache import Encoders, FeatureCache, attach_features, content_key
 from paragon.configuration_paragon import ParagonConfig
-from paragon.data import DataSelection, collate, denormalise, load_examples, load_selection, normalise
+from paragon.data import (
+    FACTOR_RADIUS,
+    DataSelection,
+    collate,
+    denormalise,
+    factor_targets,
+    load_examples,
+    load_selection,
+    normalise,
+)
 from paragon.encoders import CLIPTextEncoder, tiny_random_clip
 from paragon_data.programs import Program
-from paragon_data.relations import RELATIONS
+from paragon_data.relations import RELATIONS, arity, pair_margin
 from paragon_data.workspace import Workspace
 from tests.paragon.workspaces import copy_workspace, generated_source, tiny_clip_dir, tiny_model
 
@@ -119,6 +128,8 @@ def test_collate_pads_and_masks(ws: Workspace, config: ParagonConfig) -> None:
         assert batch["ref_words"][i, : len(slots)].any(-1).all() and batch["rel_words"][i, : len(slots)].any(-1).all()
         assert not batch["ref_words"][i, len(slots) :].any() and not batch["ref_words"][i, :, len(ex.parse) :].any()
     assert batch["token_mask"].sum(1).tolist() == lengths and batch["obj_mask"].sum(1).tolist() == counts
+    factor = factor_targets(examples, batch["ref_candidates"].shape[1])
+    assert all(torch.equal(batch[k], factor[k]) for k in factor)  # the relation factor's targets ride along
     for i, (n, o) in enumerate(zip(lengths, counts)):
         assert torch.all(batch["word_emb"][i, n:] == 0) and torch.all(batch["pos_ids"][i, n:] == 0)
         assert torch.all(batch["obj_crops"][i, o:] == 0) and torch.all(batch["obj_pos"][i, o:] == 0)
@@ -136,6 +147,39 @@ def test_collate_pads_and_masks(ws: Workspace, config: ParagonConfig) -> None:
     featured = collate(examples)
     assert "obj_crops" not in featured and featured["obj_feat"].shape == (b, n_obj, 7)
     assert featured["obj_feat"][~featured["obj_mask"]].abs().sum() == 0
+
+
+def test_factor_targets_are_the_relation_modules_verdicts_around_a_candidate(ws: Workspace) -> None:
+    """Each one-object reference gets points around one of its candidates, labelled by the
+    relation module; "between" gets none; building the batch again gives the same points."""
+    examples = load_examples(ws, split="train") + load_examples(ws, split="test")
+    B, R = len(examples), max(sum(len(c.candidates) for c in Program.from_json(ex.program).clauses) for ex in examples)
+    t = factor_targets(examples, R)
+    assert t["factor_offsets"].shape == (B, R, 32, 2) and t["factor_labels"].shape == (B, R, 32)
+    checked = 0
+    for i, ex in enumerate(examples):
+        program, layout = Program.from_json(ex.program), ex.layout
+        refs = [(clause.relation, c) for clause in program.clauses for c in clause.candidates]
+        assert t["factor_mask"][i].tolist() == [arity(rel) == 1 for rel, _ in refs] + [False] * (R - len(refs))
+        for r, (relation, candidates) in enumerate(refs):
+            if arity(relation) != 1:
+                assert not t["factor_labels"][i, r].any()
+                continue
+            offsets = t["factor_offsets"][i, r].double().numpy()
+            for c in candidates:  # the points lie around one candidate and carry its verdicts
+                points = denormalise(offsets + normalise(layout.centres[c], ex.bounds), ex.bounds)
+                if np.linalg.norm(points - layout.centres[c], axis=-1).max() <= FACTOR_RADIUS + 1e-4:
+                    margin = pair_margin(
+                        relation, points, layout.centres[c], layout.radii[c], layout.radii[program.target], layout.frame
+                    )
+                    assert (margin > 0).tolist() == t["factor_labels"][i, r].bool().tolist()
+                    checked += 1
+                    break
+            else:
+                raise AssertionError(f"example {i} reference {r}: points around no candidate")
+    assert checked >= B and 0.05 < t["factor_labels"][t["factor_mask"]].mean() < 0.95  # both verdicts occur
+    again = factor_targets(examples, R)
+    assert all(torch.equal(t[k], again[k]) for k in t)
 
 
 def test_only_the_generators_sentences_get_phrase_targets(ws: Workspace, config: ParagonConfig) -> None:

@@ -5,6 +5,7 @@ import torch
 import torch.nn.functional as F
 
 from paragon.losses import (
+    factor_bce,
     match_references,
     mixture_nll,
     paragon_loss,
@@ -100,6 +101,35 @@ def test_program_supervision_adds_its_terms_and_reaches_the_parser():
     (loss - base).backward()  # the two supervision terms alone
     assert model.parser.slots.slots_mu.grad.abs().sum() > 0
     assert model.parser.relation_mha.q.weight.grad.abs().sum() > 0  # relation phrases learn to pair
+
+
+def test_factor_bce_reads_the_matched_slot_at_its_references_points():
+    labels = torch.tensor([[[1.0, 0.0, 1.0]]])  # (B, R, P): one reference
+    right, wrong = 4 * (2 * labels - 1), -4 * (2 * labels - 1)  # (B, R, P) logits
+    factor_logits = torch.stack([wrong, right], dim=1)  # (B, N = 2, R, P): slot 1 has it right
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    assert factor_bce(factor_logits, labels, mask, torch.tensor([[1]])) < 0.05
+    torch.testing.assert_close(
+        factor_bce(factor_logits, labels, mask, torch.tensor([[0]])),
+        F.binary_cross_entropy_with_logits(wrong[0], labels[0]),
+    )
+    assert factor_bce(factor_logits, labels, mask, torch.tensor([[-1]])) == 0  # unmatched
+    assert factor_bce(factor_logits, labels, ~mask, torch.tensor([[1]])) == 0  # no points ("between")
+
+
+def test_the_factor_term_teaches_the_relation_factor_and_the_relation_phrases():
+    config = small_config().replace(relation_factor=True, relation_factor_weight=0.5, reference_supervision=True)
+    batch = make_batch(config)
+    model = ParagonModel(config)
+    out = model(batch, alpha=0.5)
+    B, N = batch["obj_mask"].shape[0], config.num_slots
+    assert out.factor_logits.shape == (B, N, 1, batch["factor_offsets"].shape[2])
+    loss, parts = paragon_loss(out, batch, config)
+    base, _ = paragon_loss(out, batch, config.replace(relation_factor_weight=0.0))
+    assert "factor" in parts and torch.allclose(loss, base + 0.5 * parts["factor"])
+    (loss - base).backward()
+    assert model.gnn.relation.offset.weight.grad.abs().sum() > 0
+    assert model.parser.relation_mha.q.weight.grad.abs().sum() > 0  # the slot's relation phrase is what it reads
 
 
 def test_tree_distance_counts_steps_and_puts_long_paths_far():

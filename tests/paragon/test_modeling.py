@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from paragon.losses import mixture_nll, paragon_loss
 from paragon.modeling_paragon import (
@@ -11,13 +12,14 @@ from paragon.modeling_paragon import (
     ParagonModel,
     ParticleGNN,
     RelationBinding,
+    RelationFactor,
     SlotAttention,
     SoftParser,
     masked_softmax,
     soft_resample,
 )
 from paragon.parsing import Parse, batch_parses, path_id
-from paragon_data.relations import COLLISION_CLEARANCE
+from paragon_data.relations import COLLISION_CLEARANCE, Frame, pair_margin
 from tests.paragon.factories import collate, make_batch, make_example, small_config
 
 
@@ -354,13 +356,14 @@ def test_free_space_sampling_moves_the_weight_off_objects_beside_the_particles(c
     radius, mask, subject = torch.tensor([[0.01, 0.01]]), torch.ones(1, 2), torch.tensor([[1.0, 0.0]])
     bounds = torch.tensor([[-0.3, 0.3, -0.2, 0.2]])
 
-    def phi(x):
+    def phi(x, seen=None):
         return gnn.free_space(x, obj_pos, radius, mask, subject, bounds)
 
     particles = torch.tensor([[[0.5, 0.5], [-0.5, -0.5]]]).repeat(1, 32, 1)  # (1, 64, 2): on object 1, free
     log_w = torch.log(torch.tensor([[0.9, 0.1]]).repeat(1, 32) / 32)
+    seen = torch.zeros(1, 1, 64, 2)  # (B, N, K, 2): the one reference each particle observes
     assert phi(particles[:, :1])[0, 0] < -5
-    x, new_log_w = gnn.sample_free_space(particles, log_w, phi, torch.Generator().manual_seed(0))
+    x, new_log_w = gnn.sample_free_space(particles, log_w, seen, phi, torch.Generator().manual_seed(0))
     assert x.shape == particles.shape and new_log_w.shape == log_w.shape
     close(new_log_w.exp().sum(dim=-1), torch.ones(1))
     w, on_object = new_log_w.exp()[0], phi(x)[0] < -3
@@ -380,6 +383,75 @@ def test_free_space_sampling_acts_in_eval_mode_only_and_is_seeded(config, batch)
     assert a.particles.shape == b.particles.shape and not torch.allclose(a.particles, b.particles)
     close(b.log_weights.exp().sum(dim=-1), torch.ones(b.log_weights.shape[0]))
     close(b.particles, sampled(batch, generator=g()).particles)
+
+
+# ---- relation factor ------------------------------------------------------------------------
+
+
+def test_the_relation_factor_is_a_gated_log_indicator_that_only_reweighs():
+    factor = RelationFactor(word_dim=6, dim=16)
+    x = torch.randn(2, 5, 2, requires_grad=True)  # (B, K, 2)
+    seen, rel = torch.randn(2, 3, 5, 2), torch.randn(2, 3, 6)  # (B, N, K, 2), (B, N, Dw)
+    out = factor(x, seen, rel, torch.tensor([[1.0, 1.0, 0.0], [0.0, 0.0, 0.0]]))
+    assert out.shape == (2, 5) and (out <= 0).all() and (out[1] == 0).all()  # no slot: no factor
+    close(out[0], factor(x, seen[:, :2], rel[:, :2], torch.ones(2, 2))[0])  # a gated slot adds nothing
+    out.sum().backward()
+    assert x.grad is None  # the placements are detached: the factor reweighs, it does not move them
+    assert factor.offset.weight.grad.abs().sum() > 0
+
+
+def test_the_relation_factor_learns_a_relations_shape_from_the_relation_module():
+    """Trained on points labelled by ``pair_margin``, the factor tells "left of" from the rest
+    on points it never saw (the geometry ``paragon.data.factor_targets`` teaches)."""
+    torch.manual_seed(0)
+    frame, half = Frame(right=(1.0, 0.0), away=(0.0, 1.0)), 0.35  # metres per normalised unit
+
+    def points(n):
+        offsets = (torch.rand(n, 2) * 2 - 1) * 0.55  # metres around a reference at the origin
+        labels = pair_margin("left", offsets.double().numpy(), (0.0, 0.0), 0.03, 0.03, frame) > 0
+        return (offsets / half)[None, None], torch.as_tensor(labels, dtype=torch.float32)[None, None]
+
+    factor, rel = RelationFactor(word_dim=4, dim=32), torch.ones(1, 1, 4)
+    optimiser = torch.optim.Adam(factor.parameters(), lr=1e-2)
+    for _ in range(300):
+        offsets, labels = points(128)
+        loss = F.binary_cross_entropy_with_logits(factor.logits(offsets, rel), labels)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    offsets, labels = points(1000)
+    said = factor.logits(offsets, rel) > 0
+    holds = labels.bool()
+    assert holds.any() and (said[holds].float().mean() > 0.85) and ((~said[~holds]).float().mean() > 0.95)
+
+
+def test_the_relation_factor_reweighs_by_the_objects_each_particle_observes(config):
+    """With one object every context particle observes it; the weights are the plain GNN's
+    times the factor at (placement - object), and the draws of free-space sampling are weighed
+    against the references their own particle observed."""
+    B, N, K = 1, 2, config.num_particles
+    rel, belief = torch.randn(B, N, config.word_dim), torch.ones(B, N, 1)
+    pos, box, mask = (
+        torch.tensor([[[0.2, -0.1]]]),
+        torch.tensor([[[0.4, 0.4, 0.6, 0.6]]]),
+        torch.ones(B, 1, dtype=torch.bool),
+    )
+    plain = ParticleGNN(config.replace(resampling=False))
+    with_factor = ParticleGNN(config.replace(resampling=False, relation_factor=True))
+    with_factor.load_state_dict(plain.state_dict(), strict=False)
+    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    x, log_w = plain(rel, belief, pos, box, mask, alpha=0.5, generator=g())
+    x2, log_w2 = with_factor(rel, belief, pos, box, mask, alpha=0.5, generator=g())
+    close(x, x2)
+    seen = pos[:, None].expand(B, N, K, 2)
+    close(log_w2, torch.log_softmax(log_w + with_factor.relation(x, seen, rel, torch.ones(B, N)), dim=-1))
+    picks = []
+    phi = lambda x, seen: picks.append(seen) or x.new_zeros(x.shape[:2])  # noqa: E731
+    seen = torch.randn(B, N, K, 2)
+    with_factor.eval().sample_free_space(x, log_w, seen, phi, torch.Generator().manual_seed(0))
+    observed = picks[0]
+    assert observed.shape == (B, N, K, 2)
+    assert all(any(torch.equal(observed[0, :, j], seen[0, :, k]) for k in range(K)) for j in range(K))
 
 
 def test_eval_particles_sets_k_in_eval_mode_only(config, batch):
