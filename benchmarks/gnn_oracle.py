@@ -95,7 +95,8 @@ def run_gnn(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, alpha: float) 
 
 def oracle_factor_loss(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, examples: list[Example]) -> torch.Tensor:
     """The relation factor's term with the oracle's slots: reference r sits in node r."""
-    t = {k: v[:, :SLOTS] for k, v in factor_targets(examples, SLOTS).items()}  # (B, R <= SLOTS, ...)
+    n_refs = max(sum(len(c.candidates) for c in Program.from_json(e.program).clauses) for e in examples)
+    t = {k: v[:, :SLOTS] for k, v in factor_targets(examples, max(n_refs, 1)).items()}  # (B, R <= SLOTS, ...)
     B, R, P, _ = t["factor_offsets"].shape
     offsets = t["factor_offsets"].reshape(B, 1, R * P, 2).expand(-1, SLOTS, -1, -1)
     logits = gnn.relation.logits(offsets, names(b["relation"])).reshape(B, SLOTS, R, P)  # (B, N, R, P)
