@@ -69,10 +69,10 @@ class ParagonConfig:
     anchored_decoder: bool = False
     scene_observation: bool = False
     free_space: bool = False
-    relation_factor: bool = False  # a learnt pairwise factor on each reference's offset reweighs the placements
     free_space_temperature: float = 0.005  # m: the softness of the free-space factor's edges
     free_space_eval_temperature: float = 0.0  # m, in eval mode; 0: free_space_temperature
     free_space_sampling: float = 0.0  # eval: std (normalised) of the kernel placements are drawn from; 0: off
+    relation_factor: bool = False  # a learnt pairwise factor on each reference's offset reweighs the placements
     alpha_train: float = 0.5
     alpha_eval: float = 1.0
 

@@ -498,7 +498,9 @@ class RelationFactor(nn.Module):
     ("left of the mug and in front of the bowl") is then a product of one soft indicator per
     relation, which the particle weights carry; the GNN's latent score has to learn that
     intersection through its messages. The placements are detached: the factor reweighs, it
-    does not move particles. It is trained through the placement likelihood alone.
+    does not move particles. It learns from the placement likelihood and, with
+    ``relation_factor_weight``, from the relation module's verdicts (``paragon.losses.factor_bce``),
+    which it needs: from the likelihood alone it gained nothing (docs/training.md, "q15").
 
     Shapes:
         x (B, K, 2), seen (B, N, K, 2), relation_emb (B, N, Dw), gate (B, N) -> (B, K).
@@ -563,7 +565,8 @@ class ParticleGNN(nn.Module):
     ``anchored_decoder``, the gate-weighted mean of particle k's observed object positions: the
     decoder then learns an offset from the references rather than an absolute place
     (docs/model.md, "Anchored decoder"). With ``free_space`` the weights then get the free-space
-    factor, and with ``free_space_sampling`` evaluation draws its placements around the particles
+    factor, with ``relation_factor`` the :class:`RelationFactor` of each context node, and with
+    ``free_space_sampling`` evaluation draws its placements around the particles
     (:meth:`sample_free_space`).
 
     Shapes:
