@@ -38,6 +38,7 @@ from paragon.data import (  # noqa: E402
     denormalise,
     factor_targets,
     load_selection,
+    program_references,
     reference_targets,
 )
 from paragon.evaluation import summarise  # noqa: E402
@@ -95,7 +96,7 @@ def run_gnn(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, alpha: float) 
 
 def oracle_factor_loss(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, examples: list[Example]) -> torch.Tensor:
     """The relation factor's term with the oracle's slots: reference r sits in node r."""
-    n_refs = max(sum(len(c.candidates) for c in Program.from_json(e.program).clauses) for e in examples)
+    n_refs = max(len(program_references(Program.from_json(e.program))) for e in examples)
     t = {k: v[:, :SLOTS] for k, v in factor_targets(examples, max(n_refs, 1)).items()}  # (B, R <= SLOTS, ...)
     B, R, P, _ = t["factor_offsets"].shape
     offsets = t["factor_offsets"].reshape(B, 1, R * P, 2).expand(-1, SLOTS, -1, -1)

@@ -463,12 +463,16 @@ def _grammar_words(ex: Example) -> tuple[Parse, tuple[ObjectWords, ...], str] | 
     return ex.parse, ex.task.objects, ex.program
 
 
-def collate(examples: Sequence[Example], device: torch.device | str | None = None) -> dict[str, torch.Tensor]:
+def collate(
+    examples: Sequence[Example], device: torch.device | str | None = None, supervision: bool = True
+) -> dict[str, torch.Tensor]:
     """Pad ``examples`` into one batch, as ``docs/model-interface.md`` specifies.
 
     B examples, L = most tokens, O = most objects. Padded token and object slots are zero and
     masked out; dependency edges exist only between real tokens. Each example must carry a parse
     and word embeddings, and either crop features (``obj_feat``) or crop pixels (``crops``).
+    ``supervision=False`` leaves out the keys only the loss reads (the phrase and relation-factor
+    targets), for inference.
     """
     if not examples:
         raise ValueError("cannot collate an empty batch")
@@ -513,8 +517,9 @@ def collate(examples: Sequence[Example], device: torch.device | str | None = Non
         **reference_targets([ex.program for ex in examples], objects),
     }
     R = batch["ref_candidates"].shape[1]
-    batch.update(phrase_targets([_grammar_words(ex) for ex in examples], R, length))
-    batch.update(factor_targets(examples, R))
+    if supervision:
+        batch.update(phrase_targets([_grammar_words(ex) for ex in examples], R, length))
+        batch.update(factor_targets(examples, R))
     if all(ex.obj_feat is not None for ex in examples):
         dv = examples[0].obj_feat.shape[-1]
         obj_feat = torch.zeros(b, objects, dv)
@@ -542,18 +547,21 @@ def reference_targets(programs: Sequence[str], n_objects: int) -> dict[str, torc
       (several when it is ambiguous);
     - ``ref_relation`` (B, R) long: the index in ``RELATIONS`` of the reference's clause.
     """
-    refs = [
-        [(RELATIONS.index(clause.relation), c) for clause in Program.from_json(p).clauses for c in clause.candidates]
-        for p in programs
-    ]
+    refs = [program_references(Program.from_json(p)) for p in programs]
     R = max(1, *map(len, refs))
     candidates = torch.zeros(len(programs), R, n_objects, dtype=torch.bool)
     relation = torch.zeros(len(programs), R, dtype=torch.long)
     for b, example_refs in enumerate(refs):
         for r, (rel, objects) in enumerate(example_refs):
             candidates[b, r, list(objects)] = True
-            relation[b, r] = rel
+            relation[b, r] = RELATIONS.index(rel)
     return {"ref_candidates": candidates, "ref_relation": relation}
+
+
+def program_references(program: Program) -> list[tuple[str, tuple[int, ...]]]:
+    """The program's references in the order every batch key indexes them (R): clause by
+    clause, each reference slot of a clause with its relation and its candidate objects."""
+    return [(clause.relation, c) for clause in program.clauses for c in clause.candidates]
 
 
 FACTOR_POINTS = 32  # points per reference at which the relation factor is supervised
@@ -579,8 +587,7 @@ def factor_targets(examples: Sequence[Example], n_refs: int) -> dict[str, torch.
         program, layout = Program.from_json(ex.program), ex.layout
         rng = np.random.default_rng(int.from_bytes(hashlib.sha1(ex.instruction_id.encode()).digest()[:8], "little"))
         target_radius = float(layout.radii[program.target])
-        refs = [(clause.relation, c) for clause in program.clauses for c in clause.candidates]
-        for r, (relation, candidates) in enumerate(refs):
+        for r, (relation, candidates) in enumerate(program_references(program)):
             if arity(relation) != 1:
                 continue
             c = int(rng.choice(sorted(candidates)))

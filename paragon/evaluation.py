@@ -152,7 +152,7 @@ def predict_examples(
     attentions: list[dict[str, np.ndarray]] = []
     for start in range(0, len(examples), batch_size):
         chunk = examples[start : start + batch_size]
-        batch = collate(chunk, device)
+        batch = collate(chunk, device, supervision=False)
         generator = torch.Generator(device=device).manual_seed(seed_for(seed, start))
         out = model(batch, alpha=config.alpha(False), generator=generator)
         bounds = torch.tensor([ex.bounds for ex in chunk], dtype=torch.float64, device=out.particles.device)

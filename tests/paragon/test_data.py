@@ -130,6 +130,9 @@ def test_collate_pads_and_masks(ws: Workspace, config: ParagonConfig) -> None:
     assert batch["token_mask"].sum(1).tolist() == lengths and batch["obj_mask"].sum(1).tolist() == counts
     factor = factor_targets(examples, batch["ref_candidates"].shape[1])
     assert all(torch.equal(batch[k], factor[k]) for k in factor)  # the relation factor's targets ride along
+    inference = collate(examples, supervision=False)  # what evaluation builds: no loss-only targets
+    assert set(batch) - set(inference) == {"ref_words", "rel_words", *factor}
+    assert all(torch.equal(batch[k], inference[k]) for k in inference)
     for i, (n, o) in enumerate(zip(lengths, counts)):
         assert torch.all(batch["word_emb"][i, n:] == 0) and torch.all(batch["pos_ids"][i, n:] == 0)
         assert torch.all(batch["obj_crops"][i, o:] == 0) and torch.all(batch["obj_pos"][i, o:] == 0)
