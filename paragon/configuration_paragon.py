@@ -12,6 +12,8 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from paragon.parsing import TREE_STEPS
+
 TEXT_ENCODERS = ("minilm", "clip")
 VISION_ENCODERS = ("crop_cnn", "clip")
 AGGREGATIONS = ("max", "sum", "mean")
@@ -53,6 +55,7 @@ class ParagonConfig:
     recovery_weight: float = 10.0
     relation_adapter: int = 0  # hidden width of the residual adapter on relation phrases; 0: none
     relation_binding: bool = False  # relation attention biased by the tree path from the slot's object words
+    binding_steps: int = 3  # ... which tells apart paths of up to this many steps up and down
 
     # Grounding.
     ground_dim: int = 256
@@ -124,6 +127,8 @@ class ParagonConfig:
             raise ValueError(f"crop_padding must be >= 0, got {self.crop_padding}")
         if not self.crop_cnn_channels or any(c < 1 for c in self.crop_cnn_channels):
             raise ValueError(f"crop_cnn_channels must be positive, got {self.crop_cnn_channels}")
+        if not isinstance(self.binding_steps, int) or not 1 <= self.binding_steps <= TREE_STEPS:
+            raise ValueError(f"binding_steps must be an integer in [1, {TREE_STEPS}], got {self.binding_steps!r}")
         if self.struct_dim % self.attn_heads:
             raise ValueError(f"struct_dim ({self.struct_dim}) must be divisible by attn_heads ({self.attn_heads})")
         for name in ("alpha_train", "alpha_eval"):

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from paragon.configuration_paragon import ParagonConfig
 from paragon.encoders import CropCNN
-from paragon.parsing import NUM_EDGE_TYPES, NUM_TREE_PATHS, POS_TAGS, path_steps
+from paragon.parsing import NUM_EDGE_TYPES, POS_TAGS, num_tree_paths, path_ids_within, path_steps
 from paragon_data.relations import COLLISION_CLEARANCE, RELATIONS
 
 
@@ -221,6 +221,7 @@ class AttentionWeights(nn.Module):
 
 
 BINDING_PRIOR = 2.0  # logits: the binding table's start on a relation word's likely paths
+BINDING_PRIOR_UP = 5  # ... which climb 1 to this many steps (and descend at most 1)
 
 
 class RelationBinding(nn.Module):
@@ -230,15 +231,18 @@ class RelationBinding(nn.Module):
         \beta_{h,n,m} = \textstyle\sum_l a^n_{\text{obj},l}\; E_h[\tau_{l,m}]
 
     with :math:`\tau_{l,m}` the id of the tree path from token l to token m (``paragon.parsing``:
-    u steps up to their lowest common ancestor, d steps down) and :math:`E` a learnt table (one
-    value per head). It starts at ``BINDING_PRIOR`` on the paths that climb one to three steps and
+    u steps up to their lowest common ancestor, d steps down), told apart up to ``binding_steps``
+    each way (longer paths share one id), and :math:`E` a learnt table (one value per head). It
+    starts at ``BINDING_PRIOR`` on the paths that climb one to ``BINDING_PRIOR_UP`` steps and
     descend at most one (a relation word above its noun, "left" in "left of the mug", or beside
     such an ancestor, "left" in "the left side of the box") and at 0 elsewhere: from zero it
     barely moved within a CPU budget. Added to the relation attention's logits, it lets
     the slot holding "bowl" in "left of the mug and behind the bowl" prefer the words near its own
     noun in the tree ("behind", two steps up) to those near the other one: without it every slot's
     relation attention read the same mixture of all relation words (docs/model.md, "Relation
-    binding").
+    binding"). The first word of a diagonal ("front" in "in front and to the left of the bowl")
+    and relation words above "one of the two bowls" lie four to five steps up: with
+    ``binding_steps`` 3 they shared the id of every far word.
 
     Shapes:
         object_attn (B, N, L), tree_path (B, L, L) -> (B, H, N, L).
@@ -246,19 +250,20 @@ class RelationBinding(nn.Module):
 
     def __init__(self, config: ParagonConfig):
         super().__init__()
-        self.table = nn.Embedding(NUM_TREE_PATHS, config.attn_heads)
+        self.steps = config.binding_steps
+        self.table = nn.Embedding(num_tree_paths(self.steps), config.attn_heads)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
         with torch.no_grad():
             self.table.weight.zero_()
-            for path in range(1, NUM_TREE_PATHS):
-                up, down = path_steps(path)
-                if 1 <= up <= 3 and down <= 1:
+            for path in range(1, self.table.num_embeddings):
+                up, down = path_steps(path, self.steps)
+                if 1 <= up <= BINDING_PRIOR_UP and down <= 1:
                     self.table.weight[path] = BINDING_PRIOR
 
     def forward(self, object_attn: Tensor, tree_path: Tensor) -> Tensor:
-        per_pair = self.table(tree_path)  # (B, L, L, H): how token m looks from token l
+        per_pair = self.table(path_ids_within(tree_path, self.steps))  # (B, L, L, H): how token m looks from token l
         return torch.einsum("bnl,blmh->bhnm", object_attn, per_pair)
 
 

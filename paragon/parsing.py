@@ -12,7 +12,8 @@ Tree paths (``tree_path``, read by the relation attention's binding bias): the s
 token l to token m of one sentence climbs u steps to their lowest common ancestor and descends d
 steps; the pair's id is ``1 + u * (TREE_STEPS + 1) + d`` when u, d <= ``TREE_STEPS`` (1 = the same
 token; in "left of the mug", mug -> left is u = 2, d = 0), and 0 when the path is longer, the
-tokens lie in different sentences of a multi-root parse, or either is padding.
+tokens lie in different sentences of a multi-root parse, or either is padding. A reader that
+tells fewer paths apart re-indexes them with :func:`path_ids_within`.
 """
 
 from __future__ import annotations
@@ -105,8 +106,7 @@ UNKNOWN_POS = POS_ID["X"]
 UNKNOWN_DEP = DEP_ID["<unk>"]
 CHILD_TO_HEAD, HEAD_TO_CHILD, ROOT_LOOP = 0, 1, 2
 NUM_EDGE_TYPES = len(DEP_LABELS) * 3
-TREE_STEPS = 3  # paths with at most this many steps up and down get their own id
-NUM_TREE_PATHS = 1 + (TREE_STEPS + 1) ** 2
+TREE_STEPS = 7  # paths with at most this many steps up and down get their own id (int8 ids)
 FAR_IN_TREE = 2 * TREE_STEPS + 2  # the length ``tree_distance`` gives a path too long for an id
 
 
@@ -208,14 +208,29 @@ def parse_many(texts: Iterable[str], nlp, batch_size: int = 256) -> list[Parse]:
     return [from_doc(doc) for doc in nlp.pipe(texts, batch_size=batch_size)]
 
 
-def path_id(up: Any, down: Any) -> Any:
-    """The id of the tree path with ``up`` and ``down`` steps, each <= ``TREE_STEPS`` (ints or arrays)."""
-    return 1 + up * (TREE_STEPS + 1) + down
+def num_tree_paths(steps: int = TREE_STEPS) -> int:
+    """How many path ids there are when paths of at most ``steps`` up and down have their own (0 included)."""
+    return 1 + (steps + 1) ** 2
 
 
-def path_steps(path: int | Tensor) -> tuple[int | Tensor, int | Tensor]:
+def path_id(up: Any, down: Any, steps: int = TREE_STEPS) -> Any:
+    """The id of the tree path with ``up`` and ``down`` steps, each <= ``steps`` (ints or arrays)."""
+    return 1 + up * (steps + 1) + down
+
+
+def path_steps(path: int | Tensor, steps: int = TREE_STEPS) -> tuple[int | Tensor, int | Tensor]:
     """Steps (up, down) of a tree path id > 0: the inverse of :func:`path_id`."""
-    return (path - 1) // (TREE_STEPS + 1), (path - 1) % (TREE_STEPS + 1)
+    return (path - 1) // (steps + 1), (path - 1) % (steps + 1)
+
+
+def path_ids_within(tree_path: Tensor, steps: int) -> Tensor:
+    """``tree_path`` ids (``TREE_STEPS``) re-indexed for a table of paths of at most ``steps`` up
+    and down (:func:`num_tree_paths` ``(steps)`` ids); longer paths become 0. Same shape."""
+    if steps == TREE_STEPS:
+        return tree_path
+    up, down = path_steps(tree_path)
+    inside = (tree_path > 0) & (up <= steps) & (down <= steps)
+    return torch.where(inside, path_id(up, down, steps), torch.zeros_like(tree_path))
 
 
 def tree_distance(tree_path: Tensor) -> Tensor:

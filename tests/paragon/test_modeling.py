@@ -6,6 +6,7 @@ import torch.nn.functional as F
 
 from paragon.losses import mixture_nll, paragon_loss
 from paragon.modeling_paragon import (
+    BINDING_PRIOR,
     AttentionWeights,
     DependencyMPNN,
     Grounding,
@@ -112,7 +113,7 @@ def test_relation_binding_points_each_slot_at_the_words_above_its_own_noun():
     config = small_config(relation_binding=True)
     binding = RelationBinding(config)
     with torch.no_grad():
-        binding.table.weight[path_id(2, 0)] = 20.0  # "two steps above my object words"
+        binding.table.weight[path_id(2, 0, config.binding_steps)] = 20.0  # "two steps above my object words"
     tree = batch_parses([parse])["tree_path"]  # (1, L, L)
     object_attn = torch.zeros(1, 2, 7)
     object_attn[0, 0, 3] = object_attn[0, 1, 6] = 1.0  # slot 0 holds "ball", slot 1 "box"
@@ -121,6 +122,16 @@ def test_relation_binding_points_each_slot_at_the_words_above_its_own_noun():
     relation_attn = attention(torch.zeros(1, 2, config.struct_dim), torch.zeros(1, 7, config.struct_dim),
                               torch.ones(1, 7, dtype=torch.bool), binding(object_attn, tree))  # fmt: skip
     assert relation_attn[0, 0, 1] > 0.99 and relation_attn[0, 1, 4] > 0.99
+
+
+def test_binding_steps_size_the_table_and_its_prior_reaches_five_steps_up():
+    short = RelationBinding(small_config(relation_binding=True))  # binding_steps 3: old checkpoints' table
+    long = RelationBinding(small_config(relation_binding=True, binding_steps=6))
+    assert short.table.num_embeddings == 17 and long.table.num_embeddings == 50
+    start = long.table.weight[:, 0]
+    assert start[path_id(4, 1, 6)] == BINDING_PRIOR and start[path_id(5, 0, 6)] == BINDING_PRIOR
+    assert start[path_id(6, 0, 6)] == 0 and start[path_id(2, 2, 6)] == 0 and start[0] == 0
+    assert short.table.weight[path_id(3, 1, 3), 0] == BINDING_PRIOR
 
 
 # ---- masks: padding never leaks ---------------------------------------------------------------

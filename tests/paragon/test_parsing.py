@@ -12,9 +12,11 @@ from paragon.parsing import (
     Parse,
     batch_parses,
     from_doc,
+    num_tree_paths,
     parse,
     parse_many,
     path_id,
+    path_ids_within,
     path_steps,
 )
 
@@ -73,8 +75,25 @@ def test_tree_paths_count_the_steps_up_to_the_common_ancestor_and_down(nlp):
     assert paths[mug, left] == path_id(2, 0) and paths[left, mug] == path_id(0, 2)
     assert paths[silver, left] == path_id(3, 0)
     assert paths[plate, put] == path_id(1, 0) and paths[plate, left] == path_id(1, 2)
-    assert paths[silver, plate] == 0  # five steps up to "put", one down: too long
+    assert paths[silver, plate] == path_id(5, 1)  # five steps up to "put", one down
     assert path_steps(path_id(2, 1)) == (2, 1)
+
+
+def test_a_shorter_table_keeps_the_short_paths_and_puts_the_long_ones_far(nlp):
+    p = parse(SENTENCE, nlp)
+    silver, plate, mug, left = (p.tokens.index(w) for w in ("silver", "plate", "mug", "left"))
+    within = path_ids_within(torch.from_numpy(p.tree_paths).long(), 3)
+    assert within[mug, left] == path_id(2, 0, 3) and within[silver, plate] == 0
+    assert int(within.max()) < num_tree_paths(3)
+
+
+def test_the_first_word_of_a_diagonal_lies_four_steps_above_its_noun(nlp):
+    # What `binding_steps` 3 could not see: "front" of "in front and to the left of the bowl".
+    p = parse("put the mug in front and to the left of the bowl and behind the plate", nlp)
+    bowl, front, plate, behind = (p.tokens.index(w) for w in ("bowl", "front", "plate", "behind"))
+    assert path_steps(int(p.tree_paths[bowl, front])) == (4, 1)
+    assert path_ids_within(torch.from_numpy(p.tree_paths).long(), 3)[bowl, front] == 0
+    assert path_steps(int(p.tree_paths[plate, behind])) == (1, 0)
 
 
 def test_tree_paths_of_separate_sentences_are_unrelated():
