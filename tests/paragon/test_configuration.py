@@ -35,6 +35,8 @@ def test_defaults_are_the_papers_numbers():
         {"relation_adapter": 1.5},
         {"relation_factor_weight": 1.0},  # supervises a factor that is off
         {"relation_factor": True, "relation_factor_weight": -1.0},
+        {"binding_steps": 0},
+        {"binding_steps": 8},  # past the paths a batch carries (TREE_STEPS)
     ],
 )
 def test_invalid_values_are_rejected(changes):
