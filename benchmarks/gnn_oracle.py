@@ -38,7 +38,6 @@ from paragon.data import (  # noqa: E402
     denormalise,
     factor_targets,
     load_selection,
-    program_references,
     reference_targets,
 )
 from paragon.evaluation import summarise  # noqa: E402
@@ -84,7 +83,8 @@ def oracle_batch(examples: list[Example]) -> dict[str, torch.Tensor]:
     target = torch.as_tensor(np.stack([e.target_pos for e in examples]))
     bounds = torch.tensor([e.bounds for e in examples], dtype=torch.float32)
     return {"belief": belief, "relation": relation, "gate": gate, "subject": subject, "mask": mask,
-            "pos": pos, "box": box, "radius": radius, "bounds": bounds, "target": target}  # fmt: skip
+            "pos": pos, "box": box, "radius": radius, "bounds": bounds, "target": target,
+            "ref_candidates": refs["ref_candidates"]}  # fmt: skip
 
 
 def run_gnn(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -96,8 +96,8 @@ def run_gnn(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, alpha: float) 
 
 def oracle_factor_loss(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, examples: list[Example]) -> torch.Tensor:
     """The relation factor's term with the oracle's slots: reference r sits in node r."""
-    n_refs = max(len(program_references(Program.from_json(e.program))) for e in examples)
-    t = {k: v[:, :SLOTS] for k, v in factor_targets(examples, max(n_refs, 1)).items()}  # (B, R <= SLOTS, ...)
+    n_refs = b["ref_candidates"].shape[1]  # every reference of the batch, as collate counts them
+    t = {k: v[:, :SLOTS] for k, v in factor_targets(examples, n_refs).items()}  # (B, R <= SLOTS, ...)
     B, R, P, _ = t["factor_offsets"].shape
     offsets = t["factor_offsets"].reshape(B, 1, R * P, 2).expand(-1, SLOTS, -1, -1)
     logits = gnn.relation.logits(offsets, names(b["relation"])).reshape(B, SLOTS, R, P)  # (B, N, R, P)
