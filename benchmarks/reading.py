@@ -1,7 +1,7 @@
 """Benchmark: how a trained model reads instructions, per category: grounding and relation binding.
 
     python benchmarks/reading.py --workspace WS --ckpt RUN [--ckpt RUN2 ...] [--split test]
-                                 [--limit 1500] [--seed 0] [--out reading.json]
+                                 [--limit 1500] [--seed 0] [--set model.KEY=VALUE ...] [--out reading.json]
 
 For a sample of structured examples (``--limit``, drawn with ``--seed`` from the split) it runs
 the model once in eval mode and reports, per category (single / comp / comp*):
@@ -22,12 +22,17 @@ the model once in eval mode and reports, per category (single / comp / comp*):
   the reference's own words, and of its relation attention on that reference's relation words
   (``paragon.phrases``; mean over the references whose words were found): whether the slot
   reads the right words at all;
+- ``misgrounded``: for the references no slot grounds, where the holding slot's belief went
+  instead, as shares of them: ``moved_object`` (the object being moved, never a reference),
+  ``other_reference`` (an object another reference of the program matches), ``same_kind`` (an
+  object of the reference's kind in another colour), ``other``;
 - ``success`` with the model's inference settings, and ``success_grounded``: over the examples
   whose subject and references are all grounded.
 
-Success lost with everything grounded is the placement's or the binding's; comparing
-``relation`` across categories shows whether compositions lose their relations. Prints one JSON
-object (also written to ``--out``).
+``--set`` overrides the checkpoints' inference settings, as ``paragon-data evaluate --set`` does
+(e.g. ``model.eval_exclude_subject=false``). Success lost with everything grounded is the
+placement's or the binding's; comparing ``relation`` across categories shows whether
+compositions lose their relations. Prints one JSON object (also written to ``--out``).
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ import torch  # noqa: E402
 from paragon.cache import Encoders, attach_features  # noqa: E402
 from paragon.data import DataSelection, Example, collate, load_selection  # noqa: E402
 from paragon.evaluation import category_of, predict_examples, score  # noqa: E402
-from paragon.training import Checkpoint, load_checkpoint, resolve_checkpoint  # noqa: E402
+from paragon.training import Checkpoint, inference_overrides, load_checkpoint, resolve_checkpoint  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
 
@@ -88,11 +93,27 @@ def reading_facts(checkpoint: Checkpoint, examples: list[Example], batch_size: i
                     "spare_gates": None
                     if gate is None
                     else [float(gate[i, n]) for n in range(gate.shape[1]) if n not in holder],
+                    "misgrounded": [
+                        misgrounding(ex, candidates, refs, r, int(top[i, n]))
+                        for r, n in zip(refs, holder)
+                        if not candidates[r, top[i]].any()
+                    ],
                     "object_words": [share(out.object_attn[i, n], words[r]) for r, n in zip(refs, holder)],
                     "relation_words": [share(out.relation_attn[i, n], relation_words[r]) for r, n in zip(refs, holder)],
                 }
             )
     return facts
+
+
+def misgrounding(ex: Example, candidates: torch.Tensor, refs: list[int], r: int, picked: int) -> str:
+    """Where reference ``r``'s holding slot put its belief instead (``picked``): the moved object,
+    another reference's object, an object of the same kind, or another object. ``candidates`` (R, O)."""
+    if picked == ex.subject_index:
+        return "moved_object"
+    if any(bool(candidates[other, picked]) for other in refs if other != r):
+        return "other_reference"
+    kinds = {ex.task.objects[m].kind for m in range(candidates.shape[1]) if candidates[r, m]}
+    return "same_kind" if ex.task.objects[picked].kind in kinds else "other"
 
 
 def share(attn: torch.Tensor, words: torch.Tensor) -> float | None:
@@ -103,6 +124,12 @@ def share(attn: torch.Tensor, words: torch.Tensor) -> float | None:
 def mean_of(values: list[float | None]) -> float | None:
     found = [v for v in values if v is not None]
     return float(np.mean(found)) if found else None
+
+
+def misgrounded_shares(kinds: list[str]) -> dict[str, float | int]:
+    """How many references were not grounded, and the share (%) of each place their belief went."""
+    places = ("moved_object", "other_reference", "same_kind", "other")
+    return {"n": len(kinds), **{p: round(100 * kinds.count(p) / len(kinds), 1) if kinds else 0.0 for p in places}}
 
 
 def summary(facts: list[dict], success: np.ndarray) -> dict[str, dict]:
@@ -131,13 +158,16 @@ def summary(facts: list[dict], success: np.ndarray) -> dict[str, dict]:
             "spare_gate_open": None
             if chosen[0]["spare_gates"] is None
             else mean_of([float(g > 0.5) for f in chosen for g in f["spare_gates"]]),
+            "misgrounded": misgrounded_shares([m for f in chosen for m in f["misgrounded"]]),
             "object_words": mean_of([v for f in chosen for v in f["object_words"]]),
             "relation_words": mean_of([v for f in chosen for v in f["relation_words"]]),
             "success": success[idx].mean(),
             "grounded": len(grounded) / len(idx),
             "success_grounded": success[grounded].mean() if grounded else None,
         }
-        out[name] = {k: v if k == "examples" or v is None else round(100 * float(v), 1) for k, v in row.items()}
+        out[name] = {
+            k: v if k in ("examples", "misgrounded") or v is None else round(100 * float(v), 1) for k, v in row.items()
+        }
     return out
 
 
@@ -148,16 +178,18 @@ def main() -> None:
     parser.add_argument("--split", default="test")
     parser.add_argument("--limit", type=int, default=1500, help="examples drawn from the split (0 = all)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", default=[], help="an inference setting, model.KEY=VALUE")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
+    inference = inference_overrides(args.set)
     ws = open_workspace(args.workspace)
     examples = load_selection(ws, DataSelection(split=args.split, source="template"))
     if args.limit and args.limit < len(examples):
         picked = np.random.default_rng(args.seed).permutation(len(examples))[: args.limit]
         examples = [examples[i] for i in sorted(picked)]
-    result = {"split": args.split, "examples": len(examples), "seed": args.seed, "runs": {}}
+    result = {"split": args.split, "examples": len(examples), "seed": args.seed, "inference": inference, "runs": {}}
     for spec in args.ckpt:
-        checkpoint = load_checkpoint(resolve_checkpoint(ws, spec))
+        checkpoint = load_checkpoint(resolve_checkpoint(ws, spec), inference=inference)
         attach_features(examples, ws, Encoders(checkpoint.config), f"template-{args.split}")
         success = score(examples, predict_examples(checkpoint, examples, args.seed))
         result["runs"][spec] = summary(reading_facts(checkpoint, examples), success)

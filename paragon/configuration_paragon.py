@@ -49,6 +49,7 @@ class ParagonConfig:
     mpnn_aggr: str = "max"
     num_slots: int = 4
     slot_iters: int = 3
+    subject_slot: bool = False  # the subject competes with the slots for tokens (ours, docs/model.md)
     attn_heads: int = 8
     object_attention: str = "slot"
     recovery_hidden: int = 256
@@ -66,6 +67,7 @@ class ParagonConfig:
     # Particle mean-field GNN.
     num_particles: int = 100
     eval_particles: int = 0  # K in eval mode; 0: num_particles (the network is per particle)
+    eval_exclude_subject: bool = False  # eval mode: a slot's belief leaves out the object the subject grounds
     gnn_iters: int = 16
     particle_dim: int = 128
     particle_init_std: float = 0.2
@@ -196,9 +198,15 @@ class ParagonConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
-# Fields that change only how a trained model infers (eval mode), never its weights:
+# Fields that change only how a trained model infers, never its weights (no parameters):
 # `paragon-data evaluate --set model.FIELD=VALUE` may override them on a checkpoint.
-INFERENCE_FIELDS = ("eval_particles", "alpha_eval", "free_space_eval_temperature", "free_space_sampling")
+INFERENCE_FIELDS = (
+    "eval_particles",
+    "alpha_eval",
+    "free_space_eval_temperature",
+    "free_space_sampling",
+    "eval_exclude_subject",
+)
 
 
 def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:

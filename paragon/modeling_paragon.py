@@ -155,8 +155,12 @@ class SlotAttention(nn.Module):
     Slots start from N learned vectors (plus learned-scale Gaussian noise in training) rather
     than one shared Gaussian: evaluation is deterministic and slots are distinct from the start.
 
+    ``claimed`` (B, L), when given, is one more competitor in the softmax over slots: the
+    subject's logits (``subject_slot``), so the words the subject reads are not the slots' to read.
+
     Shapes:
-        x (B, L, S), token_mask (B, L) -> slots (B, N, S), attention (B, N, L) summing to 1 over L.
+        x (B, L, S), token_mask (B, L), claimed (B, L) or None -> slots (B, N, S), attention
+        (B, N, L) summing to 1 over L.
     """
 
     def __init__(self, config: ParagonConfig):
@@ -175,7 +179,9 @@ class SlotAttention(nn.Module):
         nn.init.xavier_uniform_(self.slots_mu)
         nn.init.constant_(self.slots_log_sigma, math.log(0.1))
 
-    def forward(self, x: Tensor, token_mask: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, x: Tensor, token_mask: Tensor, generator: torch.Generator | None = None, claimed: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         B, N, S = x.shape[0], self.slots_mu.shape[0], x.shape[-1]
         slots = self.slots_mu.expand(B, N, S)  # (B, N, S)
         if self.training:
@@ -185,7 +191,9 @@ class SlotAttention(nn.Module):
         k, v = self.k(x), self.v(x)  # (B, L, S)
         for _ in range(self.iters):
             logits = torch.einsum("bns,bls->bnl", self.q(self.norm_s(slots)), k) * self.scale
-            attn = torch.softmax(logits, dim=1) * token_mask[:, None, :]  # (B, N, L) over slots
+            if claimed is not None:
+                logits = torch.cat([logits, claimed[:, None, :]], dim=1)  # (B, N + 1, L)
+            attn = torch.softmax(logits, dim=1)[:, :N] * token_mask[:, None, :]  # (B, N, L) over slots
             attn = attn / (attn.sum(dim=-1, keepdim=True) + 1e-8)  # weighted mean over tokens
             updates = attn @ v  # (B, N, S)
             slots = self.gru(updates.reshape(B * N, S), slots.reshape(B * N, S)).reshape(B, N, S)
@@ -329,6 +337,7 @@ class SoftParser(nn.Module):
         super().__init__()
         self.mpnn = DependencyMPNN(config)
         self.subject = nn.Linear(config.struct_dim, 1)
+        self.subject_slot = config.subject_slot
         self.slots = SlotAttention(config)
         self.object_mha = (
             AttentionWeights(config.struct_dim, config.attn_heads) if config.object_attention == "mha" else None
@@ -348,8 +357,10 @@ class SoftParser(nn.Module):
         tree_path: Tensor | None = None,
     ) -> Triplets:
         x = self.mpnn(pos_ids, token_mask, edge_index, edge_type, word_emb)  # (B, L, S)
-        a_subj = masked_softmax(self.subject(x).squeeze(-1), token_mask)  # (B, L)
-        slots, a_obj = self.slots(x, token_mask, generator)  # (B, N, S), (B, N, L)
+        subject_logits = self.subject(x).squeeze(-1)  # (B, L)
+        a_subj = masked_softmax(subject_logits, token_mask)  # (B, L)
+        claimed = subject_logits if self.subject_slot else None
+        slots, a_obj = self.slots(x, token_mask, generator, claimed)  # (B, N, S), (B, N, L)
         if self.object_mha is not None:
             a_obj = self.object_mha(slots, x, token_mask)
         bias = None
@@ -462,6 +473,21 @@ class Grounding(nn.Module):
             logits = logits + t @ self.position(obj_geom).transpose(1, 2)  # (B, P, O)
         mask = obj_mask[:, None, :]
         return masked_logits(logits, mask), masked_softmax(logits, mask)
+
+
+def exclude_subject(logits: Tensor, belief: Tensor, obj_mask: Tensor) -> tuple[Tensor, Tensor]:
+    r"""The moved object is not its own reference: each slot's logits get
+    :math:`\log(1 - b^\text{subj}_m)`, so an object the subject grounds drops out of the slots'
+    beliefs (the subject's belief is detached: this only reads it). Applied in eval mode only
+    (``eval_exclude_subject``): trained with it, models did worse (docs/model.md).
+
+    Shapes:
+        logits, belief (B, 1 + N, O) with the subject first, obj_mask (B, O) -> the same.
+    """
+    keep = torch.log1p(-belief[:, :1].detach().clamp(max=1 - 1e-4))  # (B, 1, O)
+    slots = masked_logits(logits[:, 1:] + keep, obj_mask[:, None, :])  # (B, N, O)
+    slot_belief = masked_softmax(slots, obj_mask[:, None, :])
+    return torch.cat([logits[:, :1], slots], dim=1), torch.cat([belief[:, :1], slot_belief], dim=1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -898,6 +924,8 @@ class ParagonModel(nn.Module):
         if self.config.grounding_position:
             geom = torch.cat([batch["obj_pos"], batch["obj_box"]], dim=-1)
         logits, belief = self.grounding(phrases, self.object_features(batch), obj_mask, geom)  # (B, 1 + N, O)
+        if self.config.eval_exclude_subject and not self.training:
+            logits, belief = exclude_subject(logits, belief, obj_mask)
         relations = t.relation_emb if self.relation_adapter is None else self.relation_adapter(t.relation_emb)
         relation_logits = None if self.relation_head is None else self.relation_head(relations)  # (B, N, C + 1)
         slot_weight = None if relation_logits is None else 1 - torch.softmax(relation_logits, dim=-1)[..., -1]

@@ -16,6 +16,7 @@ from paragon.modeling_paragon import (
     RelationFactor,
     SlotAttention,
     SoftParser,
+    exclude_subject,
     masked_softmax,
     soft_resample,
 )
@@ -124,6 +125,24 @@ def test_relation_binding_points_each_slot_at_the_words_above_its_own_noun():
     assert relation_attn[0, 0, 1] > 0.99 and relation_attn[0, 1, 4] > 0.99
 
 
+def test_words_the_subject_claims_are_not_the_slots_to_read(config, batch):
+    torch.manual_seed(0)
+    B, L = batch["token_mask"].shape
+    x = DependencyMPNN(config)(batch["pos_ids"], batch["token_mask"], batch["edge_index"], batch["edge_type"])
+    slots = SlotAttention(config).eval()
+    claimed = torch.full((B, L), -30.0)
+    claimed[:, 0] = 30.0  # the subject holds token 0 outright
+    _, free = slots(x, batch["token_mask"])
+    _, attn = slots(x, batch["token_mask"], claimed=claimed)
+    assert (free[:, :, 0] > 1e-3).any()
+    assert (attn[:, :, 0] < 1e-6).all()
+    torch.testing.assert_close(attn.sum(-1), torch.ones(B, config.num_slots))
+    # In the parser the claim is the subject head's logits, so the slots' reading trains that head too.
+    parser = SoftParser(config.replace(subject_slot=True))
+    parser(*parser_inputs(batch)).object_emb.sum().backward()
+    assert parser.subject.weight.grad.abs().sum() > 0
+
+
 def test_binding_steps_size_the_table_and_its_prior_reaches_five_steps_up():
     short = RelationBinding(small_config(relation_binding=True))  # binding_steps 3: old checkpoints' table
     long = RelationBinding(small_config(relation_binding=True, binding_steps=6))
@@ -138,10 +157,18 @@ def test_binding_steps_size_the_table_and_its_prior_reaches_five_steps_up():
 
 
 @pytest.mark.parametrize(
-    "object_attention, words, binding", [("slot", False, False), ("mha", False, False), ("slot", True, True)]
+    "object_attention, words, binding, subject_slot",
+    [
+        ("slot", False, False, False),
+        ("mha", False, False, False),
+        ("slot", True, True, False),
+        ("slot", False, False, True),
+    ],
 )
-def test_padding_does_not_change_the_parser(object_attention, words, binding):
-    config = small_config(object_attention=object_attention, parser_words=words, relation_binding=binding)
+def test_padding_does_not_change_the_parser(object_attention, words, binding, subject_slot):
+    config = small_config(
+        object_attention=object_attention, parser_words=words, relation_binding=binding, subject_slot=subject_slot
+    )
     one, two = padded_pair(config)
     parser = SoftParser(config).eval()
     if words:  # a trained word projection (it starts at zero)
@@ -157,6 +184,33 @@ def test_padding_does_not_change_the_parser(object_attention, words, binding):
     for field in ("subject_emb", "object_emb", "relation_emb", "recovery_loss"):
         close(getattr(a, field), getattr(b, field)[:1])
     assert (b.object_attn[0, :, n:] == 0).all()
+
+
+def test_a_slot_never_grounds_the_object_the_subject_grounds():
+    obj_mask = torch.tensor([[True, True, True, False]])
+    logits = torch.tensor([[[9.0, 0.0, 0.0, 0.0], [5.0, 1.0, 0.0, 0.0], [0.0, 0.0, 2.0, 0.0]]])  # subject, 2 slots
+    belief = masked_softmax(logits, obj_mask[:, None, :])
+    new_logits, new_belief = exclude_subject(logits, belief, obj_mask)
+    torch.testing.assert_close(new_belief[:, 0], belief[:, 0])  # the subject's own belief is untouched
+    assert belief[0, 1].argmax() == 0 and new_belief[0, 1].argmax() == 1  # slot 1 no longer picks the target
+    assert new_belief[0, 1, 0] < 0.02 * belief[0, 1, 0] and (new_belief[0, :, 3] == 0).all()  # padding stays 0
+    torch.testing.assert_close(new_belief.sum(-1), torch.ones(1, 3))
+    assert new_belief[0, 2].argmax() == 2  # a slot that never looked at the target keeps its pick
+    torch.testing.assert_close(new_logits.log_softmax(-1)[:, 1:, :3], new_belief[:, 1:, :3].log())
+
+
+def test_the_subject_exclusion_acts_in_eval_mode_only(config, batch):
+    torch.manual_seed(0)
+    base = ParagonModel(config)
+    ruled = ParagonModel(config.replace(eval_exclude_subject=True))
+    ruled.load_state_dict(base.state_dict())
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    close(ruled.train()(batch, generator=gen()).object_belief, base.train()(batch, generator=gen()).object_belief)
+    a, b = base.eval()(batch), ruled.eval()(batch)
+    moved = a.subject_belief.argmax(-1)  # (B,)
+    rows = torch.arange(len(moved))
+    assert (b.object_belief[rows, :, moved] < a.object_belief[rows, :, moved]).all()
+    close(a.subject_belief, b.subject_belief)
 
 
 @pytest.mark.parametrize("scene", [False, True])
@@ -201,10 +255,10 @@ def test_padded_objects_are_never_observed_by_particles(config):
     close(wa, wb)
 
 
-@pytest.mark.parametrize("vision_encoder", ["crop_cnn", "clip"])
-def test_padding_does_not_change_the_model(vision_encoder):
+@pytest.mark.parametrize("vision_encoder, exclude", [("crop_cnn", False), ("clip", False), ("crop_cnn", True)])
+def test_padding_does_not_change_the_model(vision_encoder, exclude):
     # K = 1 makes the whole forward deterministic in eval mode, so every output is comparable.
-    config = small_config(vision_encoder=vision_encoder, particles=False)
+    config = small_config(vision_encoder=vision_encoder, particles=False, eval_exclude_subject=exclude)
     one, two = padded_pair(config)
     two["obj_crops"][0, 3:] = torch.rand_like(two["obj_crops"][0, 3:])  # garbage in padded crops
     two["obj_feat"][0, 3:] = 1e3
