@@ -24,8 +24,8 @@ the model once in eval mode and reports, per category (single / comp / comp*):
   reads the right words at all;
 - ``misgrounded``: for the references no slot grounds, where the holding slot's belief went
   instead, as shares of them: ``moved_object`` (the object being moved, never a reference),
-  ``other_reference`` (an object another reference of the program matches), ``same_kind`` (an
-  object of the reference's kind in another colour), ``other``;
+  ``other_reference`` (an object another reference of the program matches), ``same_kind``
+  (another object of the reference's kind), ``other``;
 - ``success`` with the model's inference settings, and ``success_grounded``: over the examples
   whose subject and references are all grounded.
 
@@ -78,11 +78,12 @@ def reading_facts(checkpoint: Checkpoint, examples: list[Example], batch_size: i
             refs = [r for r in range(candidates.shape[0]) if candidates[r].any()]
             holder = [int(out.object_belief[i][:, candidates[r]].sum(-1).argmax()) for r in refs]  # slot per ref
             words, relation_words = batch["ref_words"][i], batch["rel_words"][i]  # (R, L)
+            grounded = [bool(candidates[r, top[i]].any()) for r in refs]  # some slot's top object is r's
             facts.append(
                 {
                     "category": category_of(ex),
                     "subject": bool(subject[i]),
-                    "references": [bool(candidates[r, top[i]].any()) for r in refs],
+                    "references": grounded,
                     "relations": None
                     if named is None
                     else [bool(named[i, n] == batch["ref_relation"][i, r]) for r, n in zip(refs, holder)],
@@ -95,8 +96,8 @@ def reading_facts(checkpoint: Checkpoint, examples: list[Example], batch_size: i
                     else [float(gate[i, n]) for n in range(gate.shape[1]) if n not in holder],
                     "misgrounded": [
                         misgrounding(ex, candidates, refs, r, int(top[i, n]))
-                        for r, n in zip(refs, holder)
-                        if not candidates[r, top[i]].any()
+                        for r, n, ok in zip(refs, holder, grounded)
+                        if not ok
                     ],
                     "object_words": [share(out.object_attn[i, n], words[r]) for r, n in zip(refs, holder)],
                     "relation_words": [share(out.relation_attn[i, n], relation_words[r]) for r, n in zip(refs, holder)],
