@@ -14,10 +14,11 @@ the model once in eval mode and reports, per category (single / comp / comp*):
   is the right one, the binding of relation words to object words;
 - ``relation_class``: the same with the head's "none" class left out (which relation the slot
   reads, whether or not its gate is open);
-- ``holder_gate``: the mean gate ``1 - p(none)`` of the slots holding a reference, and
-  ``spare_gate_open``: the share of the other slots whose gate is above 0.5 (both with
-  ``relation_supervision``): a closed gate silences a reference, an open spare slot adds a
-  relation the instruction does not have (docs/model.md, "Slot gating");
+- ``holder_gate``: the mean gate ``1 - p(none)`` of the slots holding a reference (as the GNN
+  used it: after ``eval_close_duplicates``, when on), and ``spare_gate_open``: the share of the
+  other slots whose gate is above 0.5 (both with ``relation_supervision``): a closed gate
+  silences a reference, an open spare slot adds a relation the instruction does not have
+  (docs/model.md, "Slot gating");
 - ``object_words`` and ``relation_words``: the share of the holding slot's object attention on
   the reference's own words, and of its relation attention on that reference's relation words
   (``paragon.phrases``; mean over the references whose words were found): whether the slot
@@ -72,7 +73,7 @@ def reading_facts(checkpoint: Checkpoint, examples: list[Example], batch_size: i
         top = out.object_belief.argmax(-1)  # (B, N): each slot's most believed object
         named = None if out.relation_logits is None else out.relation_logits.argmax(-1)  # (B, N)
         named_class = None if out.relation_logits is None else out.relation_logits[..., :-1].argmax(-1)  # (B, N)
-        gate = None if out.relation_logits is None else 1 - torch.softmax(out.relation_logits, -1)[..., -1]  # (B, N)
+        gate = out.slot_gate  # (B, N) or None
         for i, ex in enumerate(chunk):
             candidates = batch["ref_candidates"][i]  # (R, O)
             refs = [r for r in range(candidates.shape[0]) if candidates[r].any()]

@@ -68,6 +68,8 @@ class ParagonConfig:
     num_particles: int = 100
     eval_particles: int = 0  # K in eval mode; 0: num_particles (the network is per particle)
     eval_exclude_subject: bool = False  # eval mode: a slot's belief leaves out the object the subject grounds
+    eval_close_duplicates: bool = False  # eval mode: a slot grounding a surer slot's object closes its gate
+    eval_weight_temperature: float = 1.0  # eval mode: particle weights w^(1/T), renormalised; 1: as the GNN gives them
     gnn_iters: int = 16
     particle_dim: int = 128
     particle_init_std: float = 0.2
@@ -157,6 +159,8 @@ class ParagonConfig:
             raise ValueError(f"free_space_temperature must be > 0, got {self.free_space_temperature}")
         if self.free_space_eval_temperature < 0:
             raise ValueError(f"free_space_eval_temperature must be >= 0, got {self.free_space_eval_temperature}")
+        if self.eval_weight_temperature <= 0:
+            raise ValueError(f"eval_weight_temperature must be > 0, got {self.eval_weight_temperature}")
         if self.free_space_sampling < 0:
             raise ValueError(f"free_space_sampling must be >= 0, got {self.free_space_sampling}")
         if self.free_space_sampling and not self.free_space:
@@ -206,6 +210,8 @@ INFERENCE_FIELDS = (
     "free_space_eval_temperature",
     "free_space_sampling",
     "eval_exclude_subject",
+    "eval_close_duplicates",
+    "eval_weight_temperature",
 )
 
 

@@ -64,6 +64,7 @@ class ParagonOutput:
     relation_logits: Tensor | None  # (B, N, C + 1) relation classes of each relation phrase (+ none)
     recovery_loss: Tensor  # (B,)
     factor_logits: Tensor | None = None  # (B, N, R, P) the relation factor at the batch's factor_offsets
+    slot_gate: Tensor | None = None  # (B, N) each slot's gate 1 - p(none) as the GNN used it (eval rules applied)
 
 
 # --------------------------------------------------------------------------------------------
@@ -490,6 +491,30 @@ def exclude_subject(logits: Tensor, belief: Tensor, obj_mask: Tensor) -> tuple[T
     return torch.cat([logits[:, :1], slots], dim=1), torch.cat([belief[:, :1], slot_belief], dim=1)
 
 
+def close_duplicate_slots(gate: Tensor, belief: Tensor) -> Tensor:
+    r"""A slot that grounds what a surer slot grounds reads that reference a second time: its gate
+    closes in proportion to the overlap,
+
+    .. math::
+        g'_n = g_n \prod_{m \succ n} \big(1 - g_m \min(1, \langle b_m, b_n\rangle / \lVert b_n\rVert^2)\big)
+
+    with :math:`m \succ n` when slot m's gate is higher (of equal gates, the lower index). Two
+    open slots on one object otherwise put two relations on it, one of them usually another
+    reference's. Applied in eval mode only (``eval_close_duplicates``), like
+    :func:`exclude_subject`; it has no parameters.
+
+    Shapes:
+        gate (B, N), belief (B, N, O) -> (B, N).
+    """
+    N = gate.shape[1]
+    overlap = (belief @ belief.transpose(1, 2)) / (belief.pow(2).sum(dim=-1)[:, None, :] + 1e-8)  # (B, M, N)
+    index = torch.arange(N, device=gate.device)
+    higher = gate[:, :, None] > gate[:, None, :]  # (B, M, N): slot m's gate above slot n's
+    tied_before = (gate[:, :, None] == gate[:, None, :]) & (index[:, None] < index[None, :])
+    keep = 1 - (higher | tied_before) * gate[:, :, None] * overlap.clamp(max=1)  # (B, M, N)
+    return gate * keep.prod(dim=1)
+
+
 # --------------------------------------------------------------------------------------------
 # Particle mean-field GNN
 # --------------------------------------------------------------------------------------------
@@ -860,6 +885,23 @@ class ParticleGNN(nn.Module):
         return particles, log_w
 
 
+def sharpen_weights(log_w: Tensor, temperature: float) -> Tensor:
+    r"""The particle weights tempered: :math:`w_k^{1/T} / \sum_j w_j^{1/T}`.
+
+    Success is the weight on placements that satisfy the program, so for a given set of
+    particles the weighting that maximises it under the model's own belief puts all weight on
+    the placement it is surest of. The weights the GNN outputs are shaped by the mixture
+    likelihood (sigma 0.12), which spreads them to cover every plausible place. A temperature
+    near 0 turns success into "does the placement the robot would execute, the heaviest one,
+    satisfy the program". Applied in eval mode only (``eval_weight_temperature``, 1: off); it
+    keeps the particles and their order.
+
+    Shapes:
+        log_w (B, K) log-normalised -> (B, K).
+    """
+    return torch.log_softmax(log_w / temperature, dim=-1)
+
+
 def gather_particles(x: Tensor, ancestors: Tensor) -> Tensor:
     """Particles ``x`` (B, V, K, D) reindexed by ``ancestors`` (B, K), the same for every node
     (V may be any node count, D any feature width)."""
@@ -929,6 +971,8 @@ class ParagonModel(nn.Module):
         relations = t.relation_emb if self.relation_adapter is None else self.relation_adapter(t.relation_emb)
         relation_logits = None if self.relation_head is None else self.relation_head(relations)  # (B, N, C + 1)
         slot_weight = None if relation_logits is None else 1 - torch.softmax(relation_logits, dim=-1)[..., -1]
+        if slot_weight is not None and self.config.eval_close_duplicates and not self.training:
+            slot_weight = close_duplicate_slots(slot_weight, belief[:, 1:])
         particles, log_weights = self.gnn(
             relations,
             belief[:, 1:],
@@ -942,6 +986,8 @@ class ParagonModel(nn.Module):
             obj_radius=batch.get("obj_radius"),
             bounds=batch.get("bounds"),
         )
+        if self.config.eval_weight_temperature != 1.0 and not self.training:
+            log_weights = sharpen_weights(log_weights, self.config.eval_weight_temperature)
         factor_logits = None
         if self.gnn.relation is not None and "factor_offsets" in batch:
             B, R, P, _ = batch["factor_offsets"].shape
@@ -960,4 +1006,5 @@ class ParagonModel(nn.Module):
             relation_logits=relation_logits,
             recovery_loss=t.recovery_loss,
             factor_logits=factor_logits,
+            slot_gate=slot_weight,
         )

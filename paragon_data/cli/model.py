@@ -95,7 +95,8 @@ def evaluate(
         typer.Option(
             "--set",
             help="Override an inference setting of the checkpoints: model.key=value "
-            "(eval_particles, alpha_eval, free_space_eval_temperature, free_space_sampling, eval_exclude_subject).",
+            "(eval_particles, alpha_eval, free_space_eval_temperature, free_space_sampling, eval_exclude_subject, "
+            "eval_close_duplicates, eval_weight_temperature).",
         ),
     ] = None,
 ) -> None:

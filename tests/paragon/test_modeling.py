@@ -16,8 +16,10 @@ from paragon.modeling_paragon import (
     RelationFactor,
     SlotAttention,
     SoftParser,
+    close_duplicate_slots,
     exclude_subject,
     masked_softmax,
+    sharpen_weights,
     soft_resample,
 )
 from paragon.parsing import Parse, batch_parses, path_id
@@ -199,18 +201,61 @@ def test_a_slot_never_grounds_the_object_the_subject_grounds():
     torch.testing.assert_close(new_logits.log_softmax(-1)[:, 1:, :3], new_belief[:, 1:, :3].log())
 
 
-def test_the_subject_exclusion_acts_in_eval_mode_only(config, batch):
+def eval_outputs_with_rule(config, batch, **rule):
+    """Eval-mode outputs of a model and of its copy with an inference rule on, once it is checked
+    that in training mode the rule changes nothing."""
     torch.manual_seed(0)
     base = ParagonModel(config)
-    ruled = ParagonModel(config.replace(eval_exclude_subject=True))
+    ruled = ParagonModel(config.replace(**rule))
     ruled.load_state_dict(base.state_dict())
-    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
-    close(ruled.train()(batch, generator=gen()).object_belief, base.train()(batch, generator=gen()).object_belief)
-    a, b = base.eval()(batch), ruled.eval()(batch)
+    seeded = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    a, b = base.train()(batch, generator=seeded()), ruled.train()(batch, generator=seeded())
+    close(a.object_belief, b.object_belief)
+    close(a.log_weights, b.log_weights)
+    return base.eval()(batch, generator=seeded()), ruled.eval()(batch, generator=seeded())
+
+
+def test_the_subject_exclusion_acts_in_eval_mode_only(config, batch):
+    a, b = eval_outputs_with_rule(config, batch, eval_exclude_subject=True)
     moved = a.subject_belief.argmax(-1)  # (B,)
     rows = torch.arange(len(moved))
     assert (b.object_belief[rows, :, moved] < a.object_belief[rows, :, moved]).all()
     close(a.subject_belief, b.subject_belief)
+
+
+def test_a_slot_on_a_surer_slots_object_closes_its_gate():
+    gate = torch.tensor([[0.8, 0.9, 0.7]])
+    belief = torch.tensor([[[0.95, 0.05, 0.0], [0.9, 0.1, 0.0], [0.0, 0.1, 0.9]]])  # slots 0 and 1 on object 0
+    closed = close_duplicate_slots(gate, belief)
+    assert closed[0, 1] == gate[0, 1]  # the surest slot keeps its gate
+    assert closed[0, 0] < 0.2 * gate[0, 0]  # slot 0 reads slot 1's reference again
+    assert closed[0, 2] > 0.95 * gate[0, 2]  # a slot on another object stays open
+    tied = close_duplicate_slots(torch.tensor([[0.9, 0.9]]), belief[:, :2])
+    assert tied[0, 0] == 0.9 and tied[0, 1] < 0.2  # of equal gates the first is the surer
+
+
+def test_closing_duplicate_slots_acts_in_eval_mode_only(batch):
+    a, b = eval_outputs_with_rule(small_config(relation_supervision=True), batch, eval_close_duplicates=True)
+    close(a.object_belief, b.object_belief)  # beliefs are read, not changed
+    assert (b.slot_gate <= a.slot_gate).all() and (b.slot_gate < 0.9 * a.slot_gate).any()
+    assert not torch.allclose(a.particles, b.particles)  # the closed gates change what the GNN does
+
+
+def test_sharpened_weights_keep_their_order_and_favour_the_heaviest():
+    log_w = torch.log_softmax(torch.tensor([[0.0, 1.0, 2.0, 2.0]]), dim=-1)
+    sharp = sharpen_weights(log_w, 0.1)
+    torch.testing.assert_close(sharp.exp().sum(-1), torch.ones(1))
+    assert sharp[0, 0] < sharp[0, 1] < sharp[0, 2]
+    torch.testing.assert_close(sharp.exp()[0, 2:], torch.tensor([0.5, 0.5]), atol=1e-4, rtol=0)  # ties share
+    torch.testing.assert_close(sharpen_weights(log_w, 1.0), log_w)
+
+
+def test_the_weight_temperature_acts_in_eval_mode_only(config, batch):
+    unsharpened = config.replace(alpha_eval=0.5)  # alpha 1 would leave uniform weights to sharpen
+    a, b = eval_outputs_with_rule(unsharpened, batch, eval_weight_temperature=0.25)
+    close(a.particles, b.particles)  # the same placements, weighed differently
+    close(b.log_weights, torch.log_softmax(a.log_weights / 0.25, dim=-1))
+    assert (b.log_weights.max(-1).values > a.log_weights.max(-1).values).all()
 
 
 @pytest.mark.parametrize("scene", [False, True])
@@ -255,10 +300,17 @@ def test_padded_objects_are_never_observed_by_particles(config):
     close(wa, wb)
 
 
-@pytest.mark.parametrize("vision_encoder, exclude", [("crop_cnn", False), ("clip", False), ("crop_cnn", True)])
-def test_padding_does_not_change_the_model(vision_encoder, exclude):
+@pytest.mark.parametrize("vision_encoder, rules", [("crop_cnn", False), ("clip", False), ("crop_cnn", True)])
+def test_padding_does_not_change_the_model(vision_encoder, rules):
     # K = 1 makes the whole forward deterministic in eval mode, so every output is comparable.
-    config = small_config(vision_encoder=vision_encoder, particles=False, eval_exclude_subject=exclude)
+    # rules: the inference rules on slots (the moved object left out, duplicate slots closed).
+    config = small_config(
+        vision_encoder=vision_encoder,
+        particles=False,
+        relation_supervision=rules,
+        eval_exclude_subject=rules,
+        eval_close_duplicates=rules,
+    )
     one, two = padded_pair(config)
     two["obj_crops"][0, 3:] = torch.rand_like(two["obj_crops"][0, 3:])  # garbage in padded crops
     two["obj_feat"][0, 3:] = 1e3
