@@ -165,6 +165,8 @@ class ParagonConfig:
             raise ValueError(f"free_space_sampling must be >= 0, got {self.free_space_sampling}")
         if self.free_space_sampling and not self.free_space:
             raise ValueError("free_space_sampling weighs placements by the free-space factor: set free_space = true")
+        if self.eval_close_duplicates and not self.relation_supervision:
+            raise ValueError("eval_close_duplicates closes the slots' gates, which relation_supervision gives them")
         if self.relation_factor_weight and not self.relation_factor:
             raise ValueError("relation_factor_weight supervises the relation factor: set relation_factor = true")
         if self.logit_scale_max < self.logit_scale_init:
