@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import typing
 from pathlib import Path
 
 import cv2
@@ -9,11 +10,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from paragon.configuration_paragon import INFERENCE_FIELDS
 from paragon.data import DataSelection, load_examples
 from paragon.evaluation import Predictions, evaluate, placements_for, score, summarise
 from paragon.predict import predict
 from paragon.training import train
 from paragon_data.cli import app
+from paragon_data.cli.model import evaluate as evaluate_command
 from paragon_data.programs import Program, success
 from paragon_data.workspace import Workspace
 from tests.paragon.workspaces import copy_workspace, generated_source, tiny_model, tiny_recipe
@@ -210,3 +213,10 @@ def test_cli_train_evaluate_predict(tmp_path: Path, ws: Workspace, clip: Path) -
         app, ["predict", "-w", str(ws.root), "--ckpt", "nope", "--task", task, "--instruction", "x"]
     )
     assert missing.exit_code == 2 and "no checkpoint" in missing.output
+
+
+def test_evaluate_help_names_every_inference_setting() -> None:
+    # The CLI lists them literally (importing the config would load torch at start-up); this
+    # keeps that copy of INFERENCE_FIELDS whole.
+    help_text = typing.get_type_hints(evaluate_command, include_extras=True)["set_"].__metadata__[0].help
+    assert [f for f in INFERENCE_FIELDS if f not in help_text] == []
