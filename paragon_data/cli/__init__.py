@@ -15,6 +15,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help texts name config tables, "[qc]": plain text, not Rich markup
 )
 app.command("init")(init.init)
 app.command("generate")(generate.generate)

@@ -2,14 +2,29 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import duckdb
+import pytest
+import typer
 from typer.testing import CliRunner
 
 from paragon_data.cli import app
 
 runner = CliRunner()
+COMMANDS = typer.main.get_command(app).commands
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_help_names_the_config_tables_it_points_to(name: str) -> None:
+    """Help texts say "(default: [hits])": the brackets must reach the user, not be read as markup."""
+    command = COMMANDS[name]
+    texts = [command.help or ""] + [getattr(p, "help", None) or "" for p in command.params]
+    tables = {t for text in texts for t in re.findall(r"\[[a-z_:]+\]", text)}
+    result = runner.invoke(app, [name, "--help"], terminal_width=200)
+    assert result.exit_code == 0, result.output
+    assert sorted(t for t in tables if t not in result.output) == []
 
 
 def test_init_then_generate_then_resume(tmp_path: Path) -> None:
