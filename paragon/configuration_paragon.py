@@ -80,6 +80,7 @@ class ParagonConfig:
     free_space_eval_temperature: float = 0.0  # m, in eval mode; 0: free_space_temperature
     free_space_sampling: float = 0.0  # eval: std (normalised) of the kernel placements are drawn from; 0: off
     relation_factor: bool = False  # a learnt pairwise factor on each reference's offset reweighs the placements
+    between_factor: bool = False  # ... and a learnt factor on each pair of slots naming "between" (ours)
     alpha_train: float = 0.5
     alpha_eval: float = 1.0
 
@@ -170,6 +171,8 @@ class ParagonConfig:
             raise ValueError("eval_close_duplicates closes the slots' gates, which relation_supervision gives them")
         if self.gate_reads_object and not self.relation_supervision:
             raise ValueError("gate_reads_object widens the relation head, which relation_supervision adds")
+        if self.between_factor and not (self.relation_factor and self.relation_supervision):
+            raise ValueError("between_factor needs relation_factor and relation_supervision (the head names 'between')")
         if self.relation_factor_weight and not self.relation_factor:
             raise ValueError("relation_factor_weight supervises the relation factor: set relation_factor = true")
         if self.logit_scale_max < self.logit_scale_init:

@@ -51,7 +51,7 @@ from paragon_data.camera import TABLE_TOP_Z, Camera
 from paragon_data.instructions import SOURCE as TEMPLATE_SOURCE
 from paragon_data.instructions import ObjectWords
 from paragon_data.programs import Program
-from paragon_data.relations import RELATIONS, Frame, Layout, arity, pair_margin
+from paragon_data.relations import RELATIONS, Frame, Layout, arity, between_margin, pair_margin
 from paragon_data.workspace import Workspace, table_exists
 
 HUMAN_VIEW = "human_instructions"  # ingest's approved instructions written by people, with their split
@@ -520,6 +520,7 @@ def collate(
     if supervision:
         batch.update(phrase_targets([_grammar_words(ex) for ex in examples], R, length))
         batch.update(factor_targets(examples, R))
+        batch.update(between_targets(examples))
     if all(ex.obj_feat is not None for ex in examples):
         dv = examples[0].obj_feat.shape[-1]
         obj_feat = torch.zeros(b, objects, dv)
@@ -598,6 +599,49 @@ def factor_targets(examples: Sequence[Example], n_refs: int) -> dict[str, torch.
             offsets[b, r] = torch.as_tensor(normalise(points, ex.bounds) - normalise(centre, ex.bounds))
             labels[b, r], mask[b, r] = torch.as_tensor(holds, dtype=torch.float32), True
     return {"factor_offsets": offsets, "factor_labels": labels, "factor_mask": mask}
+
+
+def between_targets(examples: Sequence[Example]) -> dict[str, torch.Tensor]:
+    """Where the between factor learns its shape (docs/model.md, "Between factor"): for the first
+    "between" clause of each program, one candidate of each end (two different objects) and
+    ``FACTOR_POINTS`` points, half uniform in a disc of ``FACTOR_RADIUS`` around the midpoint and
+    half in the segment's neighbourhood (along -0.2..1.2 of it, across +-0.5 of its length),
+    where the relation holds, labelled by ``paragon_data.relations.between_margin`` (the
+    definition success uses). Seeded by the instruction id, apart from ``factor_targets``' draws.
+
+    - ``between_points`` (B, P, 2) and ``between_ends`` (B, 2, 2): normalised units;
+    - ``between_labels`` (B, P): 1 where the point lies between the ends;
+    - ``between_mask`` (B,) bool: the examples that carry points.
+    """
+    B, P = len(examples), FACTOR_POINTS
+    points_out, ends_out = torch.zeros(B, P, 2), torch.zeros(B, 2, 2)
+    labels, mask = torch.zeros(B, P), torch.zeros(B, dtype=torch.bool)
+    for b, ex in enumerate(examples):
+        program, layout = Program.from_json(ex.program), ex.layout
+        clause = next((c for c in program.clauses if c.relation == "between"), None)
+        pairs = [] if clause is None else [(i, j) for i in clause.candidates[0] for j in clause.candidates[1] if i != j]
+        if not pairs:
+            continue
+        digest = hashlib.sha1(f"between/{ex.instruction_id}".encode()).digest()
+        rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
+        i, j = pairs[int(rng.integers(len(pairs)))]
+        a, e = layout.centres[i], layout.centres[j]
+        near, disc = P // 2, P - P // 2
+        axis = e - a
+        normal = np.array([-axis[1], axis[0]])
+        along, across = rng.uniform(-0.2, 1.2, near), rng.uniform(-0.5, 0.5, near)
+        angle, radius = rng.uniform(0, 2 * np.pi, disc), FACTOR_RADIUS * np.sqrt(rng.uniform(0, 1, disc))
+        points = np.concatenate(
+            [
+                a + along[:, None] * axis + across[:, None] * normal,
+                (a + e) / 2 + np.stack([np.cos(angle), np.sin(angle)], axis=-1) * radius[:, None],
+            ]
+        )  # (P, 2) table metres
+        labels[b] = torch.as_tensor(between_margin(points, a, e) > 0, dtype=torch.float32)
+        points_out[b] = torch.as_tensor(normalise(points, ex.bounds))
+        ends_out[b] = torch.as_tensor(normalise(np.stack([a, e]), ex.bounds))
+        mask[b] = True
+    return {"between_points": points_out, "between_ends": ends_out, "between_labels": labels, "between_mask": mask}
 
 
 def selection_json(selection: DataSelection) -> str:

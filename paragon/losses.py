@@ -4,7 +4,7 @@ r"""The training objective (paper, "End-to-end Training").
     \mathcal{J} = \underbrace{-\log \sum_k w^*_k \exp\big(-\|x^*_k - \bar x\|^2 / 2\sigma^2\big)}_{\text{nll}}
         + \lambda\,\mathcal{J}_s \;[+\; \mu\,\mathrm{CE}(b_\text{subj}, m_\text{subj})]
         \;[+\; \nu\,\mathcal{J}_\text{ref} + \rho\,\mathcal{J}_\text{rel} + \kappa\,\mathcal{J}_\text{spread}
-        + \eta\,\mathcal{J}_\text{phrase} + \zeta\,\mathcal{J}_\text{factor}]
+        + \eta\,\mathcal{J}_\text{phrase} + \zeta\,(\mathcal{J}_\text{factor} + \mathcal{J}_\text{between})]
 
 averaged over the batch, with sigma = 0.12 in normalised coordinates (0.06 of the workspace
 size). The Gaussian's normalising constant is left out: it does not depend on the parameters.
@@ -157,6 +157,21 @@ def factor_bce(factor_logits: Tensor, labels: Tensor, mask: Tensor, assign: Tens
     return F.binary_cross_entropy_with_logits(logits, labels[b, r])
 
 
+def between_bce(between_logits: Tensor, labels: Tensor, mask: Tensor) -> Tensor:
+    r""":math:`\mathcal{J}_\text{between}`: the between factor at each "between" clause's sampled
+    points, against whether the point lies between the clause's two objects (binary
+    cross-entropy; ``paragon.data.between_targets``). The factor reads geometry only, so no slot
+    matching is needed; the relation head decides which slots it joins (docs/model.md, "Between
+    factor").
+
+    Shapes:
+        between_logits (B, P), labels (B, P), mask (B,) bool -> () (0 when no example has one).
+    """
+    if not mask.any():
+        return between_logits.sum() * 0.0
+    return F.binary_cross_entropy_with_logits(between_logits[mask], labels[mask])
+
+
 def paragon_loss(
     output: ParagonOutput, batch: dict[str, Tensor], config: ParagonConfig
 ) -> tuple[Tensor, dict[str, Tensor]]:
@@ -164,7 +179,7 @@ def paragon_loss(
     ``subject`` / ``reference`` / ``relation`` / ``spread`` / ``phrase`` / ``factor`` with
     ``config.subject_supervision`` / ``reference_supervision`` / ``relation_supervision`` /
     ``phrase_spread_weight`` / ``phrase_weight`` (these two with soft parsing) /
-    ``relation_factor_weight``; ``loss`` is the total)."""
+    ``relation_factor_weight``, and ``between`` with it and ``between_factor``; ``loss`` is the total)."""
     nll = mixture_nll(output.particles, output.log_weights, batch["target_pos"], config.sigma).mean()
     recovery = output.recovery_loss.mean()
     loss = nll + config.recovery_weight * recovery
@@ -199,5 +214,9 @@ def paragon_loss(
         factor = factor_bce(output.factor_logits, batch["factor_labels"], batch["factor_mask"], assign)
         loss = loss + config.relation_factor_weight * factor
         parts["factor"] = factor
+    if config.relation_factor_weight > 0 and output.between_logits is not None:
+        between = between_bce(output.between_logits, batch["between_labels"], batch["between_mask"])
+        loss = loss + config.relation_factor_weight * between
+        parts["between"] = between
     parts["loss"] = loss
     return loss, {name: value.detach() for name, value in parts.items()}

@@ -64,6 +64,7 @@ class ParagonOutput:
     relation_logits: Tensor | None  # (B, N, C + 1) relation classes of each relation phrase (+ none)
     recovery_loss: Tensor  # (B,)
     factor_logits: Tensor | None = None  # (B, N, R, P) the relation factor at the batch's factor_offsets
+    between_logits: Tensor | None = None  # (B, P) the between factor at the batch's between_points
     slot_gate: Tensor | None = None  # (B, N) each slot's gate 1 - p(none) as the GNN used it (eval rules applied)
 
 
@@ -578,6 +579,65 @@ class RelationFactor(nn.Module):
         return (F.logsigmoid(s) * gate[..., None]).sum(dim=1)  # (B, K)
 
 
+BETWEEN = RELATIONS.index("between")
+BETWEEN_FEATURES = 4
+BETWEEN_REACH = 4.0  # the pair-frame coordinates are clipped here (two slots on one object have no segment)
+
+
+class BetweenFactor(nn.Module):
+    r"""The factor of "between A and B" (docs/model.md, "Between factor"; ours): how well
+        placement :math:`x_k` lies between the objects :math:`y_{n,k}` and :math:`y_{m,k}` that
+        particle k observes in two context nodes, for every pair n < m of nodes that both name
+        "between":
+
+        .. math::
+            \log \psi_k = 	extstyle\sum_{n<m} eta_n eta_m\, \log\sigma(s_{nm,k}), \qquad
+            s_{nm,k} = \mathrm{MLP}ig(|u_{nm,k}|,\; v_{nm,k},\; \ell_{nm,k},\; \max_{e \in \{n,m\}}
+            \lVert x_k - y_{e,k}
+    Vertig)
+
+        with :math:`u, v` the placement's coordinates along and across the segment from its midpoint
+        in units of its half length :math:`\ell` (normalised units), and :math:`eta_n` the mass
+        slot n's relation head puts on "between" (gate included). The features are symmetric in the
+        two ends, as the relation is. :class:`RelationFactor` sees one object per slot, so it cannot
+        express a relation of two; without this factor "between" was the weakest relation
+        (docs/training.md, "q20"). It learns the shape from the relation module's verdicts
+        (``paragon.losses.between_bce``) and reweighs only: the placements are detached.
+
+        Shapes:
+            x (B, K, 2), seen (B, N, K, 2), weight (B, N) -> (B, K).
+    """
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(BETWEEN_FEATURES, dim), nn.ReLU(), nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 1)
+        )
+
+    @staticmethod
+    def features(x: Tensor, a: Tensor, b: Tensor) -> Tensor:
+        """(..., BETWEEN_FEATURES) of placements x between ends a and b, each (..., 2) (broadcast)."""
+        x, a, b = torch.broadcast_tensors(x, a, b)
+        half = (b - a) / 2
+        length = half.norm(dim=-1, keepdim=True)  # (..., 1)
+        unit = half / length.clamp(min=1e-6)
+        rel = x - (a + b) / 2
+        scale = length.clamp(min=1 / BETWEEN_REACH)
+        along = ((rel * unit).sum(dim=-1, keepdim=True).abs() / scale).clamp(max=BETWEEN_REACH)
+        across = ((rel[..., :1] * unit[..., 1:] - rel[..., 1:] * unit[..., :1]).abs() / scale).clamp(max=BETWEEN_REACH)
+        far = torch.maximum((x - a).norm(dim=-1, keepdim=True), (x - b).norm(dim=-1, keepdim=True))
+        return torch.cat([along, across, length, far], dim=-1)
+
+    def logits(self, x: Tensor, a: Tensor, b: Tensor) -> Tensor:
+        """s (...) for placements x between ends a and b, each (..., 2)."""
+        return self.net(self.features(x, a, b)).squeeze(-1)
+
+    def forward(self, x: Tensor, seen: Tensor, weight: Tensor) -> Tensor:
+        n, m = torch.triu_indices(seen.shape[1], seen.shape[1], offset=1, device=seen.device)  # (P,) each
+        s = self.logits(x.detach()[:, None], seen[:, n], seen[:, m])  # (B, P, K)
+        return (F.logsigmoid(s) * (weight[:, n] * weight[:, m])[..., None]).sum(dim=1)  # (B, K)
+
+
 SCENE_FEATURES = 9  # per (particle, object): placement 2, offset 2, object size 2, subject belief 1, subject size 2
 
 
@@ -634,7 +694,9 @@ class ParticleGNN(nn.Module):
         "Slot gating"); None weighs every slot 1, as in the paper. ``subject_belief`` (B, O) is
         the moved object's grounding, read by the scene message (``scene_observation``) and the
         free-space factor (``free_space``), which also reads ``obj_radius`` (B, O) and ``bounds``
-        (B, 4) in table metres.
+        (B, 4) in table metres. ``between_share`` (B, N), with ``between_factor``: the share of
+        slot n's gate that names "between", which :class:`BetweenFactor` weighs and
+        :class:`RelationFactor` leaves out.
     """
 
     def __init__(self, config: ParagonConfig):
@@ -660,6 +722,7 @@ class ParticleGNN(nn.Module):
         self.decoder = nn.Linear(D, 2)
         self.scene = mlp(SCENE_FEATURES, D, D) if config.scene_observation else None
         self.relation = RelationFactor(config.word_dim, D) if config.relation_factor else None
+        self.between = BetweenFactor(D) if config.between_factor else None
         self.free_space_taus = (
             (config.free_space_temperature, config.free_space_eval_temperature or config.free_space_temperature)
             if config.free_space
@@ -831,9 +894,12 @@ class ParticleGNN(nn.Module):
         subject_belief: Tensor | None = None,
         obj_radius: Tensor | None = None,
         bounds: Tensor | None = None,
+        between_share: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         B, N = relation_emb.shape[:2]
         gate = relation_emb.new_ones(B, N) if slot_weight is None else slot_weight  # (B, N)
+        if self.between is not None and between_share is None:
+            raise ValueError("between_factor needs between_share (B, N), which the relation head gives")
         V, K, D = N + 1, self.K, self.msg_h.in_features
         obs, log_iw, seen = self.observations(object_belief, obj_pos, obj_box, obj_mask, alpha, generator)
         anchor = self.anchor(seen, gate)  # (B, K, 2)
@@ -875,10 +941,13 @@ class ParticleGNN(nn.Module):
             if self.free_space_taus is not None:
                 out = out + self.free_space(x, obj_pos, obj_radius, obj_mask.float(), subject, bounds)
             if self.relation is not None:
-                out = out + self.relation(x, seen, relation_emb, gate)
+                one_object = gate if self.between is None else gate * (1 - between_share)  # (B, N)
+                out = out + self.relation(x, seen, relation_emb, one_object)
+            if self.between is not None:
+                out = out + self.between(x, seen, gate * between_share)
             return out
 
-        if self.free_space_taus is not None or self.relation is not None:
+        if self.free_space_taus is not None or self.relation is not None or self.between is not None:
             log_w = torch.log_softmax(log_w + phi(particles, seen), dim=-1)
             if self.sampling_std and not self.training:
                 particles, log_w = self.sample_free_space(particles, log_w, seen, phi, generator)
@@ -981,7 +1050,11 @@ class ParagonModel(nn.Module):
             logits, belief = exclude_subject(logits, belief, obj_mask)
         relations = t.relation_emb if self.relation_adapter is None else self.relation_adapter(t.relation_emb)
         relation_logits = None if self.relation_head is None else self.relation_head(self.head_input(relations, t))
-        slot_weight = None if relation_logits is None else 1 - torch.softmax(relation_logits, dim=-1)[..., -1]
+        relation_probs = None if relation_logits is None else torch.softmax(relation_logits, dim=-1)  # (B, N, C + 1)
+        slot_weight = None if relation_probs is None else 1 - relation_probs[..., -1]  # (B, N)
+        between_share = None
+        if self.config.between_factor:
+            between_share = relation_probs[..., BETWEEN] / slot_weight.clamp(min=1e-6)  # (B, N)
         if slot_weight is not None and self.config.eval_close_duplicates and not self.training:
             slot_weight = close_duplicate_slots(slot_weight, belief[:, 1:])
         particles, log_weights = self.gnn(
@@ -996,6 +1069,7 @@ class ParagonModel(nn.Module):
             subject_belief=belief[:, 0],
             obj_radius=batch.get("obj_radius"),
             bounds=batch.get("bounds"),
+            between_share=between_share,
         )
         if self.config.eval_weight_temperature != 1.0 and not self.training:
             log_weights = sharpen_weights(log_weights, self.config.eval_weight_temperature)
@@ -1004,6 +1078,10 @@ class ParagonModel(nn.Module):
             B, R, P, _ = batch["factor_offsets"].shape
             offsets = batch["factor_offsets"].reshape(B, 1, R * P, 2).expand(-1, relations.shape[1], -1, -1)
             factor_logits = self.gnn.relation.logits(offsets, relations).reshape(B, -1, R, P)  # (B, N, R, P)
+        between_logits = None
+        if self.gnn.between is not None and "between_points" in batch:
+            ends = batch["between_ends"]  # (B, 2, 2)
+            between_logits = self.gnn.between.logits(batch["between_points"], ends[:, :1], ends[:, 1:])  # (B, P)
         return ParagonOutput(
             particles=particles,
             log_weights=log_weights,
@@ -1017,5 +1095,6 @@ class ParagonModel(nn.Module):
             relation_logits=relation_logits,
             recovery_loss=t.recovery_loss,
             factor_logits=factor_logits,
+            between_logits=between_logits,
             slot_gate=slot_weight,
         )

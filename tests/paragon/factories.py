@@ -103,6 +103,10 @@ def collate(examples: list[dict]) -> dict[str, torch.Tensor]:
         factor_offsets=torch.linspace(-0.5, 0.5, 2 * 6).reshape(1, 1, 6, 2).expand(B, 1, 6, 2),  # (B, 1, P, 2)
         factor_labels=(torch.arange(6) % 2).float().expand(B, 1, 6),  # (B, 1, P): every other point holds
         factor_mask=torch.ones(B, 1, dtype=torch.bool),
+        between_points=torch.linspace(-0.6, 0.6, 2 * 6).reshape(1, 6, 2).expand(B, 6, 2),  # (B, P, 2)
+        between_ends=torch.tensor([[-0.5, -0.5], [0.5, 0.5]]).expand(B, 2, 2),  # (B, 2, 2)
+        between_labels=(torch.arange(6) % 2).float().expand(B, 6),  # (B, P)
+        between_mask=torch.arange(B) > 0,  # (B,): the first example has no "between"
     )
     return batch
 

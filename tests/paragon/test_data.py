@@ -14,6 +14,7 @@ from paragon.configuration_paragon import ParagonConfig
 from paragon.data import (
     FACTOR_RADIUS,
     DataSelection,
+    between_targets,
     collate,
     denormalise,
     factor_targets,
@@ -23,7 +24,7 @@ from paragon.data import (
 )
 from paragon.encoders import CLIPTextEncoder, tiny_random_clip
 from paragon_data.programs import Program
-from paragon_data.relations import RELATIONS, arity, pair_margin
+from paragon_data.relations import RELATIONS, arity, between_margin, pair_margin
 from paragon_data.workspace import Workspace
 from tests.paragon.workspaces import copy_workspace, generated_source, tiny_clip_dir, tiny_model
 
@@ -128,8 +129,8 @@ def test_collate_pads_and_masks(ws: Workspace, config: ParagonConfig) -> None:
         assert batch["ref_words"][i, : len(slots)].any(-1).all() and batch["rel_words"][i, : len(slots)].any(-1).all()
         assert not batch["ref_words"][i, len(slots) :].any() and not batch["ref_words"][i, :, len(ex.parse) :].any()
     assert batch["token_mask"].sum(1).tolist() == lengths and batch["obj_mask"].sum(1).tolist() == counts
-    factor = factor_targets(examples, batch["ref_candidates"].shape[1])
-    assert all(torch.equal(batch[k], factor[k]) for k in factor)  # the relation factor's targets ride along
+    factor = factor_targets(examples, batch["ref_candidates"].shape[1]) | between_targets(examples)
+    assert all(torch.equal(batch[k], factor[k]) for k in factor)  # the factors' targets ride along
     inference = collate(examples, supervision=False)  # what evaluation builds: no loss-only targets
     assert set(batch) - set(inference) == {"ref_words", "rel_words", *factor}
     assert all(torch.equal(batch[k], inference[k]) for k in inference)
@@ -182,6 +183,29 @@ def test_factor_targets_are_the_relation_modules_verdicts_around_a_candidate(ws:
                 raise AssertionError(f"example {i} reference {r}: points around no candidate")
     assert checked >= B and 0.05 < t["factor_labels"][t["factor_mask"]].mean() < 0.95  # both verdicts occur
     again = factor_targets(examples, R)
+    assert all(torch.equal(t[k], again[k]) for k in t)
+
+
+def test_between_targets_are_the_relation_modules_verdicts_around_the_two_ends(ws: Workspace) -> None:
+    """Each program with a "between" clause gets points around two different candidates of its
+    ends, labelled by ``between_margin``; the others get none; building them again is the same."""
+    examples = load_examples(ws, split="train") + load_examples(ws, split="test")
+    t = between_targets(examples)
+    assert t["between_points"].shape == (len(examples), 32, 2) and t["between_ends"].shape == (len(examples), 2, 2)
+    for i, ex in enumerate(examples):
+        clause = next((c for c in Program.from_json(ex.program).clauses if c.relation == "between"), None)
+        assert bool(t["between_mask"][i]) == (clause is not None)
+        if clause is None:
+            assert not t["between_labels"][i].any()
+            continue
+        a, b = (denormalise(t["between_ends"][i, e].double().numpy(), ex.bounds) for e in (0, 1))
+        index = [int(np.argmin(np.linalg.norm(ex.layout.centres - end, axis=-1))) for end in (a, b)]
+        assert index[0] in clause.candidates[0] and index[1] in clause.candidates[1] and index[0] != index[1]
+        points = denormalise(t["between_points"][i].double().numpy(), ex.bounds)
+        assert (between_margin(points, a, b) > 0).tolist() == t["between_labels"][i].bool().tolist()
+    held = t["between_labels"][t["between_mask"]]
+    assert t["between_mask"].any() and 0.05 < held.mean() < 0.6  # both verdicts occur
+    again = between_targets(examples)
     assert all(torch.equal(t[k], again[k]) for k in t)
 
 

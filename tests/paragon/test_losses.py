@@ -5,6 +5,7 @@ import torch
 import torch.nn.functional as F
 
 from paragon.losses import (
+    between_bce,
     factor_bce,
     match_references,
     mixture_nll,
@@ -130,6 +131,27 @@ def test_the_factor_term_teaches_the_relation_factor_and_the_relation_phrases():
     (loss - base).backward()
     assert model.gnn.relation.offset.weight.grad.abs().sum() > 0
     assert model.parser.relation_mha.q.weight.grad.abs().sum() > 0  # the slot's relation phrase is what it reads
+
+
+def test_between_bce_reads_only_the_examples_with_a_between_clause():
+    labels = torch.tensor([[1.0, 0.0], [1.0, 0.0]])  # (B, P)
+    logits = torch.tensor([[-4.0, 4.0], [4.0, -4.0]])  # example 0 wrong, example 1 right
+    assert between_bce(logits, labels, torch.tensor([False, True])) < 0.05
+    assert between_bce(logits, labels, torch.tensor([True, False])) > 3.9
+    assert between_bce(logits, labels, torch.tensor([False, False])) == 0
+
+
+def test_the_between_term_teaches_the_between_factor():
+    config = small_config(relation_supervision=True, relation_factor=True, relation_factor_weight=0.5)
+    batch = make_batch(config)
+    model = ParagonModel(config.replace(between_factor=True))
+    out = model(batch, alpha=0.5)
+    assert out.between_logits.shape == batch["between_labels"].shape
+    loss, parts = paragon_loss(out, batch, config.replace(between_factor=True))
+    base, _ = paragon_loss(out, batch, config.replace(relation_factor_weight=0.0))
+    assert torch.allclose(loss, base + 0.5 * (parts["factor"] + parts["between"]))
+    (loss - base).backward()
+    assert model.gnn.between.net[0].weight.grad.abs().sum() > 0
 
 
 def test_tree_distance_counts_steps_and_puts_long_paths_far():

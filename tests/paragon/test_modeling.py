@@ -8,6 +8,7 @@ from paragon.losses import mixture_nll, paragon_loss
 from paragon.modeling_paragon import (
     BINDING_PRIOR,
     AttentionWeights,
+    BetweenFactor,
     DependencyMPNN,
     Grounding,
     ParagonModel,
@@ -24,7 +25,7 @@ from paragon.modeling_paragon import (
     soft_resample,
 )
 from paragon.parsing import Parse, batch_parses, path_id
-from paragon_data.relations import COLLISION_CLEARANCE, RELATIONS, Frame, pair_margin
+from paragon_data.relations import COLLISION_CLEARANCE, RELATIONS, Frame, between_margin, pair_margin
 from tests.paragon.factories import collate, make_batch, make_example, small_config
 
 
@@ -325,6 +326,8 @@ def test_padding_does_not_change_the_model(vision_encoder, rules):
         eval_exclude_subject=rules,
         eval_close_duplicates=rules,
         gate_reads_object=rules,
+        relation_factor=rules,
+        between_factor=rules,
     )
     one, two = padded_pair(config)
     two["obj_crops"][0, 3:] = torch.rand_like(two["obj_crops"][0, 3:])  # garbage in padded crops
@@ -555,6 +558,45 @@ def test_the_relation_factor_learns_a_relations_shape_from_the_relation_module()
     said = factor.logits(offsets, rel) > 0
     holds = labels.bool()
     assert holds.any() and (said[holds].float().mean() > 0.85) and ((~said[~holds]).float().mean() > 0.95)
+
+
+def test_the_between_factor_learns_between_from_the_relation_module_and_is_symmetric():
+    """Trained on points labelled by ``between_margin`` around random pairs of objects, the
+    factor tells "between" from the rest on pairs and points it never saw, either way round."""
+    torch.manual_seed(0)
+    half = 0.35  # metres per normalised unit
+
+    def points(n):
+        a, b = (torch.rand(n, 2) * 2 - 1) * 0.3, (torch.rand(n, 2) * 2 - 1) * 0.3  # metres
+        x = (a + b) / 2 + (torch.rand(n, 2) - 0.5) * (b - a).norm(dim=-1, keepdim=True)  # around the midpoint
+        x64, a64, b64 = (t.double().numpy() for t in (x, a, b))
+        labels = [between_margin(x64[i : i + 1], a64[i], b64[i])[0] > 0 for i in range(n)]
+        return x / half, a / half, b / half, torch.tensor(labels, dtype=torch.float32)
+
+    factor = BetweenFactor(dim=32)
+    optimiser = torch.optim.Adam(factor.parameters(), lr=1e-2)
+    for _ in range(400):
+        x, a, b, labels = points(256)
+        loss = F.binary_cross_entropy_with_logits(factor.logits(x, a, b), labels)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    x, a, b, labels = points(2000)
+    said, holds = factor.logits(x, a, b) > 0, labels.bool()
+    assert holds.float().mean() > 0.1 and said[holds].float().mean() > 0.85 and (~said[~holds]).float().mean() > 0.9
+    close(BetweenFactor.features(x, a, b), BetweenFactor.features(x, b, a))
+
+
+def test_the_between_factor_joins_only_pairs_of_slots_that_both_name_between():
+    factor = BetweenFactor(dim=8)
+    B, N, K = 2, 3, 5
+    x, seen = torch.rand(B, K, 2) - 0.5, torch.rand(B, N, K, 2) - 0.5
+    moved = seen.clone()
+    moved[:, 2] = torch.rand(B, K, 2) - 0.5
+    one_end = torch.tensor([1.0, 1.0, 0.0]).expand(B, N)  # slots 0 and 1 say "between", slot 2 not
+    close(factor(x, seen, one_end), factor(x, moved, one_end))  # slot 2's object changes nothing
+    assert not torch.allclose(factor(x, seen, one_end.flip(-1)), factor(x, moved, one_end.flip(-1)))
+    close(factor(x, seen, torch.tensor([1.0, 0.0, 0.0]).expand(B, N)), torch.zeros(B, K))  # one end alone: no pair
 
 
 def test_the_relation_factor_reweighs_by_the_objects_each_particle_observes(config):
