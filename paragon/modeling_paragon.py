@@ -1054,7 +1054,9 @@ class ParagonModel(nn.Module):
         slot_weight = None if relation_probs is None else 1 - relation_probs[..., -1]  # (B, N)
         between_share = None
         if self.config.between_factor:
-            between_share = relation_probs[..., BETWEEN] / slot_weight.clamp(min=1e-6)  # (B, N)
+            # Detached: which relation a slot names is J_rel's to teach; the likelihood should not
+            # move a slot from one factor to the other to escape either (docs/model.md).
+            between_share = (relation_probs[..., BETWEEN] / slot_weight.clamp(min=1e-6)).detach()  # (B, N)
         if slot_weight is not None and self.config.eval_close_duplicates and not self.training:
             slot_weight = close_duplicate_slots(slot_weight, belief[:, 1:])
         particles, log_weights = self.gnn(
