@@ -103,7 +103,6 @@ class ParagonConfig:
     subject_supervision: bool = False
     reference_supervision: bool = False
     relation_supervision: bool = False
-    gate_reads_object: bool = False  # the relation head (so the gates) also reads the slot's object phrase (ours)
 
     def __post_init__(self) -> None:
         _choice("text_encoder", self.text_encoder, TEXT_ENCODERS)
@@ -169,8 +168,6 @@ class ParagonConfig:
             raise ValueError("free_space_sampling weighs placements by the free-space factor: set free_space = true")
         if self.eval_close_duplicates and not self.relation_supervision:
             raise ValueError("eval_close_duplicates closes the slots' gates, which relation_supervision gives them")
-        if self.gate_reads_object and not self.relation_supervision:
-            raise ValueError("gate_reads_object widens the relation head, which relation_supervision adds")
         if self.between_factor and not (self.relation_factor and self.relation_supervision):
             raise ValueError("between_factor needs relation_factor and relation_supervision (the head names 'between')")
         if self.relation_factor_weight and not self.relation_factor:

@@ -1005,9 +1005,8 @@ class ParagonModel(nn.Module):
         self.relation_adapter = RelationAdapter(config) if config.relation_adapter else None
         self.grounding = Grounding(config)
         self.gnn = ParticleGNN(config)
-        head_in = config.word_dim * (2 if config.gate_reads_object else 1)
         self.relation_head = (
-            nn.Sequential(nn.LayerNorm(head_in), nn.Linear(head_in, len(RELATIONS) + 1))
+            nn.Sequential(nn.LayerNorm(config.word_dim), nn.Linear(config.word_dim, len(RELATIONS) + 1))
             if config.relation_supervision
             else None
         )  # relation classes + "none" per slot: the supervision term's logits and the slots' gates
@@ -1020,16 +1019,6 @@ class ParagonModel(nn.Module):
         feats = crops.new_zeros(*mask.shape, self.config.visual_dim)
         feats[mask] = self.crop_cnn(crops[mask])
         return feats
-
-    def head_input(self, relations: Tensor, t: Triplets) -> Tensor:
-        """What the relation head reads (B, N, Dw) or, with ``gate_reads_object``, (B, N, 2 Dw): each
-        slot's relation phrase, and its object phrase beside it. Whether a slot holds a reference
-        is a question about its object phrase; a spare slot's relation attention may read the same
-        relation words as the holder's, and then the head cannot tell the two apart (docs/model.md,
-        "Slot gating")."""
-        if not self.config.gate_reads_object:
-            return relations
-        return torch.cat([relations, t.object_emb], dim=-1)
 
     def forward(
         self, batch: dict[str, Tensor], alpha: float | None = None, generator: torch.Generator | None = None
@@ -1049,7 +1038,7 @@ class ParagonModel(nn.Module):
         if self.config.eval_exclude_subject and not self.training:
             logits, belief = exclude_subject(logits, belief, obj_mask)
         relations = t.relation_emb if self.relation_adapter is None else self.relation_adapter(t.relation_emb)
-        relation_logits = None if self.relation_head is None else self.relation_head(self.head_input(relations, t))
+        relation_logits = None if self.relation_head is None else self.relation_head(relations)  # (B, N, C + 1)
         relation_probs = None if relation_logits is None else torch.softmax(relation_logits, dim=-1)  # (B, N, C + 1)
         slot_weight = None if relation_probs is None else 1 - relation_probs[..., -1]  # (B, N)
         between_share = None

@@ -32,7 +32,6 @@ def test_defaults_are_the_papers_numbers():
         {"free_space_eval_temperature": -0.001},
         {"eval_weight_temperature": 0.0},
         {"eval_close_duplicates": True},  # no gates without relation_supervision
-        {"gate_reads_object": True},  # widens a relation head that is not there
         {"between_factor": True, "relation_supervision": True},  # splits a relation factor that is off
         {"free_space_sampling": 0.05},
         {"relation_adapter": -1},

@@ -17,7 +17,6 @@ from paragon.modeling_paragon import (
     RelationFactor,
     SlotAttention,
     SoftParser,
-    Triplets,
     close_duplicate_slots,
     exclude_subject,
     masked_softmax,
@@ -25,7 +24,7 @@ from paragon.modeling_paragon import (
     soft_resample,
 )
 from paragon.parsing import Parse, batch_parses, path_id
-from paragon_data.relations import COLLISION_CLEARANCE, RELATIONS, Frame, between_margin, pair_margin
+from paragon_data.relations import COLLISION_CLEARANCE, Frame, between_margin, pair_margin
 from tests.paragon.factories import collate, make_batch, make_example, small_config
 
 
@@ -243,19 +242,6 @@ def test_closing_duplicate_slots_acts_in_eval_mode_only(batch):
     assert not torch.allclose(a.particles, b.particles)  # the closed gates change what the GNN does
 
 
-@pytest.mark.parametrize("reads_object", [False, True])
-def test_a_gate_that_reads_the_object_phrase_tells_apart_slots_with_the_same_relation_words(reads_object):
-    model = ParagonModel(small_config(relation_supervision=True, gate_reads_object=reads_object))
-    B, N, L, Dw = 2, model.config.num_slots, 5, model.config.word_dim
-    relation = torch.randn(B, 1, Dw).expand(B, N, Dw)  # every slot read the same relation words
-    objects = torch.randn(B, N, Dw)  # ... beside different object phrases
-    attn = torch.zeros(B, N, L)
-    t = Triplets(attn[:, 0], attn, attn, torch.zeros(B, Dw), objects, relation, torch.zeros(B))
-    logits = model.relation_head(model.head_input(relation, t))  # (B, N, C + 1)
-    assert logits.shape == (B, N, len(RELATIONS) + 1)
-    assert torch.allclose(logits[:, 0], logits[:, 1]) is not reads_object
-
-
 def test_sharpened_weights_keep_their_order_and_favour_the_heaviest():
     log_w = torch.log_softmax(torch.tensor([[0.0, 1.0, 2.0, 2.0]]), dim=-1)
     sharp = sharpen_weights(log_w, 0.1)
@@ -325,7 +311,6 @@ def test_padding_does_not_change_the_model(vision_encoder, rules):
         relation_supervision=rules,
         eval_exclude_subject=rules,
         eval_close_duplicates=rules,
-        gate_reads_object=rules,
         relation_factor=rules,
         between_factor=rules,
     )
