@@ -35,14 +35,15 @@ from paragon.configuration_paragon import ParagonConfig  # noqa: E402
 from paragon.data import (  # noqa: E402
     DataSelection,
     Example,
+    between_targets,
     denormalise,
     factor_targets,
     load_selection,
     reference_targets,
 )
 from paragon.evaluation import summarise  # noqa: E402
-from paragon.losses import factor_bce, mixture_nll  # noqa: E402
-from paragon.modeling_paragon import ParticleGNN  # noqa: E402
+from paragon.losses import between_bce, factor_bce, mixture_nll  # noqa: E402
+from paragon.modeling_paragon import BETWEEN, ParticleGNN  # noqa: E402
 from paragon.training import load_recipe  # noqa: E402
 from paragon_data.programs import Program, clause_margins, success  # noqa: E402
 from paragon_data.relations import RELATIONS, clearance_margins, table_margin  # noqa: E402
@@ -55,7 +56,7 @@ GNN_FIELDS = (
     "num_particles", "eval_particles", "gnn_iters", "particle_dim", "particle_init_std", "anchored_decoder",
     "scene_observation", "free_space", "free_space_temperature", "free_space_eval_temperature",
     "free_space_sampling", "alpha_train", "alpha_eval", "sigma", "relation_factor", "relation_factor_weight",
-    "particles", "resampling",
+    "particles", "resampling", "between_factor",
 )  # fmt: skip
 
 
@@ -91,18 +92,25 @@ def run_gnn(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, alpha: float) 
     return gnn(
         names(b["relation"]), b["belief"], b["pos"], b["box"], b["mask"], alpha,
         slot_weight=b["gate"], subject_belief=b["subject"], obj_radius=b["radius"], bounds=b["bounds"],
+        between_share=(b["relation"] == BETWEEN).float() if gnn.between is not None else None,
     )  # fmt: skip
 
 
 def oracle_factor_loss(gnn: ParticleGNN, names: torch.nn.Embedding, b: dict, examples: list[Example]) -> torch.Tensor:
-    """The relation factor's term with the oracle's slots: reference r sits in node r."""
+    """The relation factor's term with the oracle's slots (reference r sits in node r), and the
+    between factor's when there is one."""
     n_refs = b["ref_candidates"].shape[1]  # every reference of the batch, as collate counts them
     t = {k: v[:, :SLOTS] for k, v in factor_targets(examples, n_refs).items()}  # (B, R <= SLOTS, ...)
     B, R, P, _ = t["factor_offsets"].shape
     offsets = t["factor_offsets"].reshape(B, 1, R * P, 2).expand(-1, SLOTS, -1, -1)
     logits = gnn.relation.logits(offsets, names(b["relation"])).reshape(B, SLOTS, R, P)  # (B, N, R, P)
     assign = torch.arange(R).expand(B, R).masked_fill(~b["gate"][:, :R].bool(), -1)  # (B, R)
-    return factor_bce(logits, t["factor_labels"], t["factor_mask"], assign)
+    loss = factor_bce(logits, t["factor_labels"], t["factor_mask"], assign)
+    if gnn.between is not None:
+        between = between_targets(examples)
+        between_logits = gnn.between.target_logits(between["between_points"], between["between_ends"])  # (B, P)
+        loss = loss + between_bce(between_logits, between["between_labels"], between["between_mask"])
+    return loss
 
 
 def failure_shares(example: Example, points: np.ndarray) -> dict[str, float]:
@@ -134,7 +142,8 @@ def main() -> None:
     torch.manual_seed(args.seed)
     overrides = {k: v for k, v in load_recipe(args.recipe).model.items() if k in GNN_FIELDS}
     overrides.update({k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)})
-    config = ParagonConfig(word_dim=EMBED, num_slots=SLOTS, **overrides)
+    # relation_supervision: the oracle's gates stand in for the relation head's (between_factor needs it)
+    config = ParagonConfig(word_dim=EMBED, num_slots=SLOTS, relation_supervision=True, **overrides)
     ws = open_workspace(args.workspace)
     train = load_selection(ws, DataSelection(split="train", limit=20000))
     test = load_selection(ws, DataSelection(split="test", limit=args.test_limit))

@@ -632,6 +632,10 @@ class BetweenFactor(nn.Module):
         """s (...) for placements x between ends a and b, each (..., 2)."""
         return self.net(self.features(x, a, b)).squeeze(-1)
 
+    def target_logits(self, points: Tensor, ends: Tensor) -> Tensor:
+        """s (B, P) at ``between_points`` (B, P, 2) for ``between_ends`` (B, 2, 2): what ``J_between`` reads."""
+        return self.logits(points, ends[:, :1], ends[:, 1:])
+
     def forward(self, x: Tensor, seen: Tensor, weight: Tensor) -> Tensor:
         n, m = torch.triu_indices(seen.shape[1], seen.shape[1], offset=1, device=seen.device)  # (P,) each
         s = self.logits(x.detach()[:, None], seen[:, n], seen[:, m])  # (B, P, K)
@@ -1071,8 +1075,7 @@ class ParagonModel(nn.Module):
             factor_logits = self.gnn.relation.logits(offsets, relations).reshape(B, -1, R, P)  # (B, N, R, P)
         between_logits = None
         if self.gnn.between is not None and "between_points" in batch:
-            ends = batch["between_ends"]  # (B, 2, 2)
-            between_logits = self.gnn.between.logits(batch["between_points"], ends[:, :1], ends[:, 1:])  # (B, P)
+            between_logits = self.gnn.between.target_logits(batch["between_points"], batch["between_ends"])  # (B, P)
         return ParagonOutput(
             particles=particles,
             log_weights=log_weights,
