@@ -586,26 +586,25 @@ BETWEEN_REACH = 4.0  # the pair-frame coordinates are clipped here (two slots on
 
 class BetweenFactor(nn.Module):
     r"""The factor of "between A and B" (docs/model.md, "Between factor"; ours): how well
-        placement :math:`x_k` lies between the objects :math:`y_{n,k}` and :math:`y_{m,k}` that
-        particle k observes in two context nodes, for every pair n < m of nodes that both name
-        "between":
+    placement :math:`x_k` lies between the objects :math:`y_{n,k}` and :math:`y_{m,k}` that
+    particle k observes in two context nodes, for every pair n < m of nodes that both name
+    "between":
 
-        .. math::
-            \log \psi_k = 	extstyle\sum_{n<m} eta_n eta_m\, \log\sigma(s_{nm,k}), \qquad
-            s_{nm,k} = \mathrm{MLP}ig(|u_{nm,k}|,\; v_{nm,k},\; \ell_{nm,k},\; \max_{e \in \{n,m\}}
-            \lVert x_k - y_{e,k}
-    Vertig)
+    .. math::
+        \log \psi_k = \textstyle\sum_{n<m} \beta_n \beta_m\, \log\sigma(s_{nm,k}), \qquad
+        s_{nm,k} = \mathrm{MLP}\big(|u_{nm,k}|,\; v_{nm,k},\; \ell_{nm,k},\; \max_{e \in \{n,m\}}
+        \lVert x_k - y_{e,k}\rVert\big)
 
-        with :math:`u, v` the placement's coordinates along and across the segment from its midpoint
-        in units of its half length :math:`\ell` (normalised units), and :math:`eta_n` the mass
-        slot n's relation head puts on "between" (gate included). The features are symmetric in the
-        two ends, as the relation is. :class:`RelationFactor` sees one object per slot, so it cannot
-        express a relation of two; without this factor "between" was the weakest relation
-        (docs/training.md, "q20"). It learns the shape from the relation module's verdicts
-        (``paragon.losses.between_bce``) and reweighs only: the placements are detached.
+    with :math:`u, v` the placement's coordinates along and across the segment from its midpoint
+    in units of its half length :math:`\ell` (normalised units), and :math:`\beta_n` the mass
+    slot n's relation head puts on "between" (gate included). The features are symmetric in the
+    two ends, as the relation is. :class:`RelationFactor` sees one object per slot, so it cannot
+    express a relation of two; without this factor "between" was the weakest relation
+    (docs/training.md, "q20"). It learns the shape from the relation module's verdicts
+    (``paragon.losses.between_bce``) and reweighs only: the placements are detached.
 
-        Shapes:
-            x (B, K, 2), seen (B, N, K, 2), weight (B, N) -> (B, K).
+    Shapes:
+        x (B, K, 2), seen (B, N, K, 2), weight (B, N) -> (B, K).
     """
 
     def __init__(self, dim: int):
