@@ -569,6 +569,18 @@ FACTOR_POINTS = 32  # points per reference at which the relation factor is super
 FACTOR_RADIUS = 0.55  # m around the reference: past the relations' 0.4 m reach, so "too far" is seen too
 
 
+def seeded_rng(key: str) -> np.random.Generator:
+    """A generator seeded by ``key`` (an instruction id), so a batch's draws are the same every
+    time it is built."""
+    return np.random.default_rng(int.from_bytes(hashlib.sha1(key.encode()).digest()[:8], "little"))
+
+
+def disc_points(rng: np.random.Generator, centre: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points (n, 2) drawn uniformly in a disc of ``FACTOR_RADIUS`` around ``centre``."""
+    angle, radius = rng.uniform(0, 2 * np.pi, n), FACTOR_RADIUS * np.sqrt(rng.uniform(0, 1, n))
+    return centre + np.stack([np.cos(angle), np.sin(angle)], axis=-1) * radius[:, None]
+
+
 def factor_targets(examples: Sequence[Example], n_refs: int) -> dict[str, torch.Tensor]:
     """Where the relation factor learns each relation's shape (docs/model.md, "Relation factor"):
     for every one-object reference of the program, ``FACTOR_POINTS`` points drawn uniformly in a
@@ -586,15 +598,14 @@ def factor_targets(examples: Sequence[Example], n_refs: int) -> dict[str, torch.
     mask = torch.zeros(B, n_refs, dtype=torch.bool)
     for b, ex in enumerate(examples):
         program, layout = Program.from_json(ex.program), ex.layout
-        rng = np.random.default_rng(int.from_bytes(hashlib.sha1(ex.instruction_id.encode()).digest()[:8], "little"))
+        rng = seeded_rng(ex.instruction_id)
         target_radius = float(layout.radii[program.target])
         for r, (relation, candidates) in enumerate(program_references(program)):
             if arity(relation) != 1:
                 continue
             c = int(rng.choice(sorted(candidates)))
             centre = layout.centres[c]
-            angle, radius = rng.uniform(0, 2 * np.pi, P), FACTOR_RADIUS * np.sqrt(rng.uniform(0, 1, P))
-            points = centre + np.stack([np.cos(angle), np.sin(angle)], axis=-1) * radius[:, None]  # (P, 2)
+            points = disc_points(rng, centre, P)  # (P, 2)
             holds = pair_margin(relation, points, centre, float(layout.radii[c]), target_radius, layout.frame) > 0
             offsets[b, r] = torch.as_tensor(normalise(points, ex.bounds) - normalise(centre, ex.bounds))
             labels[b, r], mask[b, r] = torch.as_tensor(holds, dtype=torch.float32), True
@@ -622,21 +633,15 @@ def between_targets(examples: Sequence[Example]) -> dict[str, torch.Tensor]:
         pairs = [] if clause is None else [(i, j) for i in clause.candidates[0] for j in clause.candidates[1] if i != j]
         if not pairs:
             continue
-        digest = hashlib.sha1(f"between/{ex.instruction_id}".encode()).digest()
-        rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
+        rng = seeded_rng(f"between/{ex.instruction_id}")
         i, j = pairs[int(rng.integers(len(pairs)))]
         a, e = layout.centres[i], layout.centres[j]
         near, disc = P // 2, P - P // 2
         axis = e - a
         normal = np.array([-axis[1], axis[0]])
         along, across = rng.uniform(-0.2, 1.2, near), rng.uniform(-0.5, 0.5, near)
-        angle, radius = rng.uniform(0, 2 * np.pi, disc), FACTOR_RADIUS * np.sqrt(rng.uniform(0, 1, disc))
-        points = np.concatenate(
-            [
-                a + along[:, None] * axis + across[:, None] * normal,
-                (a + e) / 2 + np.stack([np.cos(angle), np.sin(angle)], axis=-1) * radius[:, None],
-            ]
-        )  # (P, 2) table metres
+        segment = a + along[:, None] * axis + across[:, None] * normal
+        points = np.concatenate([segment, disc_points(rng, (a + e) / 2, disc)])  # (P, 2) table metres
         labels[b] = torch.as_tensor(between_margin(points, a, e) > 0, dtype=torch.float32)
         points_out[b] = torch.as_tensor(normalise(points, ex.bounds))
         ends_out[b] = torch.as_tensor(normalise(np.stack([a, e]), ex.bounds))
