@@ -950,7 +950,7 @@ class ParticleGNN(nn.Module):
                 out = out + self.between(x, seen, gate * between_share)
             return out
 
-        if self.free_space_taus is not None or self.relation is not None or self.between is not None:
+        if self.free_space_taus is not None or self.relation is not None:  # between_factor comes with relation_factor
             log_w = torch.log_softmax(log_w + phi(particles, seen), dim=-1)
             if self.sampling_std and not self.training:
                 particles, log_w = self.sample_free_space(particles, log_w, seen, phi, generator)
