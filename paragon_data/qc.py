@@ -235,15 +235,18 @@ def run_qc(
                 "SELECT answer_id, task_id, coalesce(text, '') FROM answers ORDER BY answer_id"
             ).fetchall()
             model_scores = model_check(workspace, model_checkpoint, pending)
+        with_model = model_checkpoint is not None
         try:
             # The rules work on temporary tables only; the transaction covers what is stored.
-            _prepare(con, config, examples, targets)
+            _prepare(con, config, examples, targets, model_scores)
             _evaluate(con, config)
+            _failures(con, config, rules, with_model)
             con.execute("BEGIN TRANSACTION")
             run_id = con.execute("SELECT coalesce(max(run_id), 0) + 1 FROM qc_runs").fetchone()[0]
-            flags = _flags(con, config, rules, run_id)
-            if model_checkpoint is not None:
-                flags["model_check"] = _store_model_checks(con, run_id, model_checkpoint, model_scores)
+            flags = _flags(con, run_id)
+            if with_model:
+                _store_model_checks(con, run_id, model_checkpoint)
+                flags.setdefault("model_check", 0)
             _workers(con, config, run_id)
             result = _decide(con, config, run_id, now)
             seconds = time.perf_counter() - started
@@ -272,11 +275,12 @@ def run_qc(
             raise
         finally:
             for table in (
-                "qc_terms", "qc_eval", "qc_rel_words", "qc_tokens", "qc_common", "qc_unseen", "qc_example_words",
-                "qc_order", "qc_base", "qc_tok", "qc_seen", "qc_words", "qc_named", "qc_rel", "qc_dup", "qc_near",
-                "qc_example",
+                "qc_terms", "qc_rel_words", "qc_tokens", "qc_common", "qc_unseen", "qc_example_words",
+                "qc_model_scores", "qc_order", "qc_base", "qc_tok", "qc_seen", "qc_words", "qc_named", "qc_rel",
+                "qc_dup", "qc_near", "qc_example", "qc_failed", "qc_pre",
             ):  # fmt: skip
                 con.execute(f"DROP TABLE IF EXISTS temp.{table}")
+            con.execute("DROP VIEW IF EXISTS temp.qc_eval")
     return QCResult(
         run_id=run_id,
         n_answers=result["n_answers"],
@@ -291,8 +295,10 @@ def run_qc(
     )
 
 
-def _prepare(con: duckdb.DuckDBPyConnection, config: QCConfig, examples: list, targets: list) -> None:
-    """Small word tables the rules join against."""
+def _prepare(
+    con: duckdb.DuckDBPyConnection, config: QCConfig, examples: list, targets: list, model_scores: dict[str, float]
+) -> None:
+    """Small word tables the rules join against, and the model execution check's scores."""
     _words_table(
         con,
         "qc_terms",
@@ -313,6 +319,7 @@ def _prepare(con: duckdb.DuckDBPyConnection, config: QCConfig, examples: list, t
     )
     _words_table(con, "qc_common", [(w,) for w in sorted(ENGLISH_WORDS)], "word VARCHAR")
     _words_table(con, "qc_unseen", [(w.lower(),) for w in config.unseen_words], "word VARCHAR")
+    _words_table(con, "qc_model_scores", sorted(model_scores.items()), "answer_id VARCHAR, success DOUBLE")
 
 
 def _shared(a: str, b: str) -> str:
@@ -345,7 +352,7 @@ def _first_other(name: str, group: tuple[str, ...], attr: str) -> str:
 
 
 def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
-    """``qc_eval``: one row per answer with what every rule needs and whether it fails.
+    """``qc_eval`` (a view): one row per answer with what every rule needs and whether it fails.
 
     Built from narrow temporary tables keyed by ``aid``, the answer's place in "earlier" order
     (SubmitTime, then answer id): ``qc_base`` reads each text once (normal form, words, letter
@@ -494,7 +501,7 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
            SELECT aid, max(i / (na + ne - i)) AS example_score FROM c GROUP BY 1"""
     )
     con.execute(
-        f"""CREATE TEMP TABLE qc_eval AS
+        f"""CREATE TEMP VIEW qc_eval AS
         WITH b AS (
             SELECT b.* EXCLUDE (sig_h, norm_h, task_h, worker_h, tokens), len(b.tokens) AS n_words,
                    coalesce(t.n_common, 0) AS n_common,
@@ -545,6 +552,8 @@ _REASONS = {
     "THEN ' (WorkTimeInSeconds / pairs)' ELSE '' END || ' (at least {min_seconds})'",
     "failed_gold": "'failed gold unit: ' || CASE WHEN NOT names_target THEN 'does not name the ' || "
     "coalesce(kind, 'target') ELSE 'does not say ' || coalesce(relation, '?') END",
+    "model_check": "'the model''s placement for it satisfies the task in ' "
+    "|| CAST(round(100 * model_success) AS INTEGER) || '% of its weight'",
 }
 
 
@@ -553,25 +562,52 @@ def _condition(rule: str, config: QCConfig) -> str:
         return f"coalesce(near_score >= {config.near_duplicate_jaccard}, false)"
     if rule == "copy_of_example":
         return f"coalesce(example_score >= {config.copy_example_jaccard}, false)"
+    if rule == "model_check":
+        return "coalesce(NOT model_success >= 0.5, false)"  # as qc_model_checks.satisfied
     return f"f_{rule}"
 
 
-def _flags(con: duckdb.DuckDBPyConnection, config: QCConfig, rules: dict[str, str], run_id: int) -> dict[str, int]:
+def _failures(con: duckdb.DuckDBPyConnection, config: QCConfig, rules: dict[str, str], with_model: bool) -> None:
+    """``qc_failed``: per answer, the list of rules it fails as ``{rule, action, reason}``, whether one
+    of them rejects it and whether it failed its gold unit, with what the worker statistics need.
+
+    The list is written in the order reasons are read (reject-level rules first, then by name),
+    so the decisions join it as it is: no aggregate over the flags, no sort per answer.
+    """
+    if with_model:
+        rules = {**rules, "model_check": "review"}
+    settings = {
+        "min_words": config.min_words,
+        "max_words": config.max_words,
+        "ascii": config.min_ascii_letter_share,
+        "min_seconds": config.min_seconds_per_pair,
+    }
+    items = [
+        f"CASE WHEN {_condition(rule, config)} THEN {{'rule': '{rule}', 'action': '{action}', "
+        f"'reason': {_REASONS[rule].format(**settings)}}} END"
+        for rule, action in sorted(rules.items(), key=lambda item: (item[1], item[0]))
+    ]
+    failures = f"list_filter([{', '.join(items)}], lambda f: f IS NOT NULL)" if items else "[]"
+    model = "m.success" if with_model else "CAST(NULL AS DOUBLE)"
+    con.execute(
+        f"""CREATE TEMP TABLE qc_failed AS
+            SELECT *, list_contains(list_transform(failures, lambda f: f.action), 'reject') AS rejected,
+                   list_contains(list_transform(failures, lambda f: f.rule), 'failed_gold') AS gold_failed
+            FROM (SELECT aid, answer_id, assignment_id, position, worker_id, source, seconds, gold, f_empty,
+                         {failures} AS failures
+                  FROM (SELECT e.*, {model} AS model_success FROM qc_eval e
+                        {"LEFT JOIN qc_model_scores m USING (answer_id)" if with_model else ""}))"""
+    )
+
+
+def _flags(con: duckdb.DuckDBPyConnection, run_id: int) -> dict[str, int]:
+    """``qc_flags``: one row per (answer, failed rule); the number of failures per rule."""
     con.execute("DELETE FROM qc_flags")
-    selects = []
-    for rule, action in rules.items():
-        reason = _REASONS[rule].format(
-            min_words=config.min_words,
-            max_words=config.max_words,
-            ascii=config.min_ascii_letter_share,
-            min_seconds=config.min_seconds_per_pair,
-        )
-        selects.append(
-            f"SELECT {run_id}, answer_id, assignment_id, '{rule}', '{action}', {reason} FROM qc_eval "
-            f"WHERE {_condition(rule, config)}"
-        )
-    if selects:
-        con.execute("INSERT INTO qc_flags " + " UNION ALL ".join(selects))
+    con.execute(
+        f"""INSERT INTO qc_flags
+            SELECT {run_id}, answer_id, assignment_id, f.rule, f.action, f.reason
+            FROM (SELECT answer_id, assignment_id, unnest(failures) AS f FROM qc_failed)"""
+    )
     return dict(con.execute("SELECT rule, count(*) FROM qc_flags GROUP BY 1 ORDER BY 1").fetchall())
 
 
@@ -579,18 +615,14 @@ def _workers(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int) -> N
     con.execute("DELETE FROM qc_workers")
     con.execute(
         f"""INSERT INTO qc_workers
-        WITH f AS (
-            SELECT answer_id, bool_or(action = 'reject') AS failed, bool_or(rule = 'failed_gold') AS gold_failed
-            FROM qc_flags GROUP BY 1
-        ), w AS (
-            SELECT e.worker_id, any_value(e.source) AS source, count(DISTINCT e.assignment_id) AS n_assignments,
-                   count(*) AS n_answers, count(*) FILTER (WHERE coalesce(f.failed, false)) AS n_failed,
-                   median(e.seconds) AS median_seconds,
-                   count(*) FILTER (WHERE e.gold) AS n_gold,
-                   count(*) FILTER (WHERE e.gold AND NOT coalesce(f.gold_failed, false) AND NOT e.f_empty)
-                       AS n_gold_passed
-            FROM qc_eval e LEFT JOIN f USING (answer_id)
-            WHERE e.worker_id IS NOT NULL
+        WITH w AS (
+            SELECT worker_id, any_value(source) AS source, count(DISTINCT assignment_id) AS n_assignments,
+                   count(*) AS n_answers, count(*) FILTER (WHERE rejected) AS n_failed,
+                   median(seconds) AS median_seconds,
+                   count(*) FILTER (WHERE gold) AS n_gold,
+                   count(*) FILTER (WHERE gold AND NOT gold_failed AND NOT f_empty) AS n_gold_passed
+            FROM qc_failed
+            WHERE worker_id IS NOT NULL
             GROUP BY 1
         ), s AS (
             SELECT *, n_failed / n_answers AS failure_rate,
@@ -624,33 +656,35 @@ def _ordered_string_agg(value: str, order: str, sep: str, where: str = "true") -
 
 
 def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: datetime) -> dict[str, int]:
-    con.execute("DELETE FROM qc_answer_decisions")
+    # Each answer by its own failures and its worker first (qc_pre), then the assignments, then
+    # the answers again, since a rejected assignment or a person's approval changes them.
     con.execute(
-        f"""INSERT INTO qc_answer_decisions
-        WITH f AS (
-            SELECT answer_id, bool_or(action = 'reject') AS rejected, bool_or(action = 'review') AS reviewed,
-                   {_ordered_string_agg("reason", "action || ' ' || rule", "; ")} AS reasons
-            FROM qc_flags GROUP BY 1
-        )
-        SELECT a.answer_id, a.assignment_id, {run_id},
-               CASE WHEN coalesce(f.rejected, false) THEN 'reject'
-                    WHEN coalesce(f.reviewed, false) OR coalesce(w.flagged, false) THEN 'review'
-                    ELSE 'approve' END,
-               concat_ws('; ', f.reasons, CASE WHEN w.flagged THEN 'worker flagged: ' || w.flag_reasons END)
-        FROM answers a LEFT JOIN f USING (answer_id) LEFT JOIN qc_workers w USING (worker_id)"""
+        """CREATE TEMP TABLE qc_pre AS
+        SELECT *, concat_ws('; ', own, CASE WHEN flagged THEN 'worker flagged: ' || flag_reasons END) AS reasons
+        FROM (SELECT f.answer_id, f.assignment_id, f.position,
+                     CASE WHEN f.rejected THEN 'reject'
+                          WHEN len(f.failures) > 0 OR coalesce(w.flagged, false) THEN 'review'
+                          ELSE 'approve' END AS decision,
+                     nullif(array_to_string(list_transform(f.failures, lambda x: x.reason), '; '), '') AS own,
+                     coalesce(w.flagged, false) AS flagged, w.flag_reasons
+              FROM qc_failed f LEFT JOIN qc_workers w USING (worker_id))"""
     )
     con.execute("DELETE FROM qc_decisions")
+    # A pair says "worker flagged" only: the assignment gives the worker's reasons once, at the end.
     pair_reasons = _ordered_string_agg(
-        "'pair ' || a.position || ': ' || d.reasons", "a.position", " | ", "d.decision <> 'approve'"
+        "'pair ' || position || ': ' || concat_ws('; ', own, CASE WHEN flagged THEN 'worker flagged' END)",
+        "position",
+        " | ",
+        "decision <> 'approve'",
     )
     con.execute(
         f"""INSERT INTO qc_decisions
         WITH d AS (
-            SELECT d.assignment_id, count(*) AS n_answers,
-                   count(*) FILTER (WHERE d.decision = 'reject') AS n_rejected,
-                   count(*) FILTER (WHERE d.decision = 'review') AS n_review,
+            SELECT assignment_id, count(*) AS n_answers,
+                   count(*) FILTER (WHERE decision = 'reject') AS n_rejected,
+                   count(*) FILTER (WHERE decision = 'review') AS n_review,
                    {pair_reasons} AS reasons
-            FROM qc_answer_decisions d JOIN answers a USING (answer_id)
+            FROM qc_pre
             GROUP BY 1
         ), q AS (
             SELECT quarantine_key AS assignment_id, string_agg(reason, '; ' ORDER BY position) AS reasons
@@ -682,17 +716,19 @@ def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: 
         FROM r"""
     )
     # Answers follow a rejected assignment; a person's approval approves what no rule rejected.
+    con.execute("DELETE FROM qc_answer_decisions")
     con.execute(
-        """UPDATE qc_answer_decisions a SET decision = 'reject',
-                  reasons = concat_ws('; ', nullif(a.reasons, ''), 'assignment rejected')
-           FROM qc_decisions d WHERE d.assignment_id = a.assignment_id AND d.decision = 'reject'
-             AND a.decision <> 'reject'"""
-    )
-    con.execute(
-        """UPDATE qc_answer_decisions a SET decision = 'approve',
-                  reasons = concat_ws('; ', nullif(a.reasons, ''), 'approved by a person')
-           FROM qc_decisions d WHERE d.assignment_id = a.assignment_id AND d.overridden AND d.decision = 'approve'
-             AND a.decision = 'review'"""
+        f"""INSERT INTO qc_answer_decisions
+        SELECT p.answer_id, p.assignment_id, {run_id},
+               CASE WHEN d.decision = 'reject' THEN 'reject'
+                    WHEN d.overridden AND d.decision = 'approve' AND p.decision = 'review' THEN 'approve'
+                    ELSE p.decision END,
+               CASE WHEN d.decision = 'reject' AND p.decision <> 'reject'
+                      THEN concat_ws('; ', nullif(p.reasons, ''), 'assignment rejected')
+                    WHEN d.overridden AND d.decision = 'approve' AND p.decision = 'review'
+                      THEN concat_ws('; ', nullif(p.reasons, ''), 'approved by a person')
+                    ELSE p.reasons END
+        FROM qc_pre p LEFT JOIN qc_decisions d USING (assignment_id)"""
     )
     con.execute(f"INSERT INTO qc_decision_history SELECT {run_id}, assignment_id, decision, reasons FROM qc_decisions")
     counts = dict(con.execute("SELECT decision, count(*) FROM qc_decisions GROUP BY 1").fetchall())
@@ -706,22 +742,14 @@ def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: 
     }
 
 
-def _store_model_checks(con: duckdb.DuckDBPyConnection, run_id: int, checkpoint: str, scores: dict[str, float]) -> int:
-    """Record the execution check and flag, for review only, answers whose placement fails the program."""
+def _store_model_checks(con: duckdb.DuckDBPyConnection, run_id: int, checkpoint: str) -> None:
+    """Record the execution check (its failures are flags of the rule ``model_check``, for review only)."""
     con.execute("DELETE FROM qc_model_checks")
-    if not scores:
-        return 0
-    con.executemany(
-        "INSERT INTO qc_model_checks VALUES (?, ?, ?, ?, ?)",
-        [[aid, run_id, checkpoint, float(s), float(s) >= 0.5] for aid, s in sorted(scores.items())],
+    con.execute(
+        "INSERT INTO qc_model_checks SELECT answer_id, ?, ?, success, success >= 0.5 FROM qc_model_scores "
+        "ORDER BY answer_id",
+        [run_id, checkpoint],
     )
-    return con.execute(
-        f"""INSERT INTO qc_flags
-            SELECT {run_id}, m.answer_id, a.assignment_id, 'model_check', 'review',
-                   'the model''s placement for it satisfies the task in '
-                       || CAST(round(100 * m.success) AS INTEGER) || '% of its weight'
-            FROM qc_model_checks m JOIN answers a USING (answer_id) WHERE NOT m.satisfied"""
-    ).fetchone()[0]
 
 
 def model_execution_check(

@@ -1,9 +1,12 @@
 """Loading staged files into the workspace: transactional, idempotent, lossless.
 
-One transaction per file. Inside it, on the rows ``parse.stage_file`` staged:
+One transaction per file, on the rows ``parse.stage_file`` staged and typed (scratch tables,
+``scratch``):
 
-1. **the source**: the file itself is stored in the workspace (``sources.store_source``), the
-   lossless copy of every row; the database refers to a row by (file sha256, row number).
+1. **the source**: the file itself is stored in the workspace (``sources.store_source``, written
+   while DuckDB types the rows, before the transaction), the lossless copy of every row; the
+   database refers to a row by (file sha256, row number). Content-addressed: a file whose
+   transaction fails leaves at most that copy, which nothing refers to.
 2. **assignments**: keyed by AssignmentId. The last row of an assignment in the file is its
    version there. A version not seen before is *new* (inserted) or *updated* (it replaces the
    stored one: Submitted -> Approved); a Submitted version seen after an Approved/Rejected one is
@@ -28,6 +31,7 @@ from __future__ import annotations
 import json
 import re
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -35,8 +39,9 @@ from typing import Iterable
 
 import duckdb
 
+from paragon_data.ingest import scratch
 from paragon_data.ingest.mturk_values import sql_macros, sql_time
-from paragon_data.ingest.parse import STAGE, StagedFile, stage_file, stage_line_numbers
+from paragon_data.ingest.parse import ROW, STAGE, StagedFile, stage_file, stage_line_numbers
 from paragon_data.ingest.sources import store_source
 from paragon_data.workspace import table_exists
 
@@ -108,20 +113,22 @@ def ingest_file(con: duckdb.DuckDBPyConnection, path: Path, root: Path) -> FileS
         # Staging and mapping only touch temporary tables: a failed read must not abort the
         # transaction, and DuckDB builds large temporary tables much faster outside one.
         staged = stage_file(con, path)
-        positions = _build_rows(con, staged, set(staged.columns))
-        _build_pairs(con, positions)
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            # The copy is written while DuckDB types the rows (a file write lets go of the GIL).
+            stored = pool.submit(store_source, root, staged.name, staged.sha256, staged.data)
+            positions = _build_rows(con, staged, set(staged.columns))
+            _build_pairs(con, positions)
+            stored_path = stored.result()
         con.execute("BEGIN TRANSACTION")
         try:
-            summary = _load_staged(con, staged, root)
+            summary = _load_staged(con, staged, root, stored_path)
             con.execute("COMMIT")
         except BaseException:
             con.execute("ROLLBACK")
             raise
     finally:
+        scratch.drop(con, STAGE, "ingest_rows", "ingest_pairs")
         for table in (
-            STAGE,
-            "ingest_rows",
-            "ingest_pairs",
             "ingest_current",
             "ingest_mapped",
             "ingest_old_quarantine",
@@ -140,13 +147,13 @@ def _display_path(path: Path, root: Path) -> str:
         return str(path)
 
 
-def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path) -> FileSummary:
+def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path, stored_path: str) -> FileSummary:
     now = datetime.now(timezone.utc).replace(tzinfo=None)
     summary = FileSummary(file=staged.name, sha256=staged.sha256, format=staged.format, rows=staged.n_rows)
     summary.notes.extend(staged.notes)
     summary.unparsed_values = con.execute("SELECT coalesce(sum(_unparsed), 0) FROM ingest_rows").fetchone()[0]
 
-    summary.stored_path = stored_path = store_source(root, staged.name, staged.sha256, staged.data)
+    summary.stored_path = stored_path
 
     rank_new, rank_old = _STATUS_RANK.format("c.status"), _STATUS_RANK.format("a.status")
     con.execute(
@@ -158,8 +165,8 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path)
                                             WHERE h.assignment_id = c.assignment_id) THEN 'seen'
                         WHEN {rank_new} >= {rank_old} THEN 'updated'
                         ELSE 'stale' END AS _outcome
-            FROM (SELECT * FROM ingest_rows
-                  WHERE _row_number IN {_last_rows("assignment_id")}) c
+            FROM (SELECT COLUMNS(lambda name: NOT regexp_matches(name, '^_p[0-9]+_')) FROM ingest_rows
+                  WHERE _row_number IN {_last_rows("assignment_id")}) c  -- the pairs stay in ingest_rows
             LEFT JOIN assignments a USING (assignment_id)
             LEFT JOIN (SELECT _row_number, min(batch_id) AS batch_id, count(*) FILTER (WHERE position > 0) AS n_pairs
                        FROM ingest_pairs GROUP BY 1) b USING (_row_number)"""
@@ -309,7 +316,8 @@ def _pair_positions(con: duckdb.DuckDBPyConnection, staged: StagedFile) -> list[
 
 
 def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set[str]) -> list[int]:
-    """``ingest_rows``: one typed row per staged row, its version hash and its pairs; the pair positions k.
+    """``ingest_rows`` (a scratch table): one typed row per staged row, its version hash and its pairs;
+    the pair positions k.
 
     Pair k's fields are flat columns ``_p<k>_task`` (answer task id), ``_p<k>_input`` (Input task
     id), ``_p<k>_text``, ``_p<k>_seconds``, ``_p<k>_pasted`` and ``_p<k>_given`` (the row has pair k
@@ -392,10 +400,11 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
         f"OR coalesce(starts_with({c('WorkerId')}, 'SIM'), false))"
     )
     every = ", ".join(_ident(n) for n in staged.columns)
-    con.execute(
-        f"""CREATE TEMP TABLE ingest_rows AS
-            WITH t AS (
-                SELECT CAST(rowid + 1 AS INTEGER) AS _row_number,
+    scratch.keep(
+        con,
+        "ingest_rows",
+        f"""WITH t AS (
+                SELECT {ROW} AS _row_number,
                        {c("AssignmentId")} AS assignment_id, {c("HITId")} AS hit_id, {c("HITTypeId")} AS hit_type_id,
                        -- a row without AssignmentId is known by the hash of its fields
                        CASE WHEN {c("AssignmentId")} IS NULL THEN md5(concat_ws(chr(31), {every})) END AS _row_key,
@@ -435,7 +444,7 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
                    last7_approval_rate, channel, source, _annotation_batch, _input_batch, _input_hit, _answer_batch,
                    _answer_hit, _task_answers_invalid, {unparsed} AS _unparsed, _version, {n_given} AS _n_given
                    {pair_names}
-            FROM v"""
+            FROM v""",
     )
     return positions
 
@@ -446,7 +455,8 @@ def _raw_col(columns: set[str], name: str) -> str:
 
 
 def _build_pairs(con: duckdb.DuckDBPyConnection, positions: list[int]) -> None:
-    """``ingest_pairs``: one row per (row, k) mapped to task and batch, or with the reason it is not."""
+    """``ingest_pairs`` (a scratch table): one row per (row, k) mapped to task and batch, or with the reason
+    it is not."""
     has_units = table_exists(con, "hit_units")
     has_batches = table_exists(con, "hit_batches")
     units = (
@@ -485,9 +495,10 @@ def _build_pairs(con: duckdb.DuckDBPyConnection, positions: list[int]) -> None:
         f"SELECT {common}, 0 AS position, NULL::VARCHAR AS answer_task_id, NULL::VARCHAR AS input_task_id, "
         "NULL::VARCHAR AS instruction, NULL::DOUBLE AS seconds, NULL::BOOLEAN AS pasted FROM ingest_rows WHERE false"
     )
-    con.execute(
-        f"""CREATE TEMP TABLE ingest_pairs AS
-            WITH units AS {units}, hit_batch AS {hit_batch},
+    scratch.keep(
+        con,
+        "ingest_pairs",
+        f"""WITH units AS {units}, hit_batch AS {hit_batch},
             p0 AS ({pairs}),
             p AS (
                 SELECT p0.* EXCLUDE (given_batch), coalesce(p0.answer_task_id, p0.input_task_id) AS task_id,
@@ -518,5 +529,5 @@ def _build_pairs(con: duckdb.DuckDBPyConnection, positions: list[int]) -> None:
                         WHEN _task_answers_invalid THEN 'Answer.taskAnswers is not valid JSON'
                         ELSE 'no paragon answer fields (task_id_k / instruction_k): not a paragon HIT' END
             FROM ingest_rows
-            WHERE assignment_id IS NULL OR _task_answers_invalid OR _n_given = 0"""
+            WHERE assignment_id IS NULL OR _task_answers_invalid OR _n_given = 0""",
     )

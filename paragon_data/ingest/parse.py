@@ -1,10 +1,11 @@
 """Readers of collected results: MTurk batch-results CSV, QuestionFormAnswers XML, API JSON dumps.
 
-Every reader *stages* one file into the temporary DuckDB table ``ingest_stage``: one row per
-source row in file order (``rowid`` 0, 1, ... is the row's place in the file), every column as
-text under its original name. XML and JSON rows add ``_line``, the file line where the row
-starts. The file itself is what is kept losslessly (``paragon_data.ingest.sources``); the stage
-is its parsed view, and reading a stored source again gives the same stage.
+Every reader *stages* one file as the scratch table ``ingest_stage`` (``scratch``: Arrow record
+batches on the connection): one row per source row in file order, every column as text under its
+original name, and ``_stage_row``, the row's place in the file (1, 2, ...). XML and JSON rows add
+``_line``, the file line where the row starts. The file itself is what is kept losslessly
+(``paragon_data.ingest.sources``); the stage is its parsed view, and reading a stored source
+again gives the same stage.
 
 Column names follow the batch-results CSV whatever the format (``AssignmentId``, ``WorkerId``,
 ``HITId``, ``AssignmentStatus``, ``SubmitTime``, ``Answer.<field>`` ...), so the loader has one
@@ -22,12 +23,17 @@ import io
 import json
 import re
 import xml.etree.ElementTree as ET
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable
 
 import duckdb
+import numpy as np
+import pyarrow as pa
+
+from paragon_data.ingest import scratch
 
 __all__ = [
     "IngestError",
@@ -40,6 +46,7 @@ __all__ = [
 
 REQUIRED_COLUMNS = ("HITId", "AssignmentId", "WorkerId")
 STAGE = "ingest_stage"
+ROW = "_stage_row"  # the staged row's place in the file, 1-based
 QFA_NS = "http://mechanicalturk.amazonaws.com/AWSMechanicalTurkDataSchemas/2005-10-01/QuestionFormAnswers.xsd"
 
 # Fields of an MTurk API Assignment object (list_assignments_for_hit / GetAssignment), in order.
@@ -107,21 +114,23 @@ def detect_format(path: Path, head: bytes) -> str:
 
 
 def stage_file(con: duckdb.DuckDBPyConnection, path: Path) -> StagedFile:
-    """Read ``path`` into the temporary table ``ingest_stage`` (replacing it)."""
+    """Read ``path`` into the scratch table ``ingest_stage`` (replacing it); the file is hashed meanwhile."""
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as error:
         raise IngestError(str(path), None, None, f"cannot read: {error.strerror or error}") from error
-    sha = hashlib.sha256(data).hexdigest()
     fmt = detect_format(path, data[:64])
-    staged = StagedFile(path=path, sha256=sha, format=fmt, columns=[], n_rows=0, data=data)
-    if fmt == "results_csv":
-        _stage_csv(con, staged, data)
-    else:
-        rows = _xml_rows(path, data) if fmt == "question_form_answers_xml" else _json_rows(path, data)
-        staged.columns, staged.n_rows = _stage_python_rows(con, rows)
-        staged.header_lines = 0
+    staged = StagedFile(path=path, sha256="", format=fmt, columns=[], n_rows=0, data=data)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        digest = pool.submit(lambda: hashlib.sha256(data).hexdigest())  # hashlib lets go of the GIL
+        if fmt == "results_csv":
+            _stage_csv(con, staged, data)
+        else:
+            rows = _xml_rows(path, data) if fmt == "question_form_answers_xml" else _json_rows(path, data)
+            staged.columns, staged.n_rows = _stage_python_rows(con, rows)
+            staged.header_lines = 0
+        staged.sha256 = digest.result()
     return staged
 
 
@@ -134,7 +143,7 @@ def stage_line_numbers(con: duckdb.DuckDBPyConnection, staged: StagedFile, table
     if staged.format != "results_csv":  # XML and JSON readers stage each row's line as _line
         line = "_line"
     elif not staged.quoted_newlines:
-        line = f"rowid + {staged.header_lines + 1}"
+        line = f"{ROW} + {staged.header_lines}"
     else:
         newlines = " + ".join(
             # strlen counts bytes: no UTF-8 decoding, and a newline is one byte.
@@ -143,11 +152,11 @@ def stage_line_numbers(con: duckdb.DuckDBPyConnection, staged: StagedFile, table
         )
         line = (
             f"{staged.header_lines + 1} + coalesce(sum(1 + {newlines}) OVER "
-            "(ORDER BY rowid ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING), 0)"
+            f"(ORDER BY {ROW} ROWS BETWEEN UNBOUNDED PRECEDING AND 1 PRECEDING), 0)"
         )
     con.execute(
         f"CREATE OR REPLACE TEMP TABLE {table} AS "
-        f"SELECT CAST(rowid + 1 AS INTEGER) AS _row_number, CAST({line} AS INTEGER) AS _line_number FROM {STAGE}"
+        f"SELECT {ROW} AS _row_number, CAST({line} AS INTEGER) AS _line_number FROM {STAGE}"
     )
 
 
@@ -198,8 +207,8 @@ def _header(path: Path, data: bytes) -> list[str]:
 
 
 def _unique_names(header: list[str]) -> tuple[list[str], list[str]]:
-    """Column names DuckDB can hold (it ignores case): repeats get a ``#2`` suffix."""
-    seen: dict[str, int] = {}
+    """Column names DuckDB can hold (it ignores case): repeats (and ``_stage_row``) get a ``#2`` suffix."""
+    seen: dict[str, int] = {ROW: 1}
     names, notes = [], []
     for index, name in enumerate(header, start=1):
         name = name or f"column{index}"
@@ -279,9 +288,9 @@ def _stage_csv(con: duckdb.DuckDBPyConnection, staged: StagedFile, data: bytes) 
     staged.header_lines = 1 + sum(h.count("\n") for h in header)
     trailing = 1 if data.endswith(b"\n") else 0
     staged.quoted_newlines = data.count(b"\n") - trailing - (staged.header_lines - 1) > 0
-    con.execute(f"DROP TABLE IF EXISTS {STAGE}")
+    scratch.drop(con, STAGE)
     try:
-        con.execute(f"CREATE TEMP TABLE {STAGE} AS SELECT * FROM {source})")
+        rows = con.sql(f"SELECT * FROM {source})").to_arrow_table(scratch.BATCH_ROWS)
     except duckdb.Error as error:
         text = str(error)
         short = re.search(r"Expected Number of Columns: (\d+) Found: (\d+)", text)
@@ -294,12 +303,14 @@ def _stage_csv(con: duckdb.DuckDBPyConnection, staged: StagedFile, data: bytes) 
         if problem:
             raise problem from error
         try:
-            con.execute(f"CREATE TEMP TABLE {STAGE} AS SELECT * FROM {source}, null_padding=true, parallel=false)")
+            rows = con.sql(f"SELECT * FROM {source}, null_padding=true, parallel=false)").to_arrow_table(
+                scratch.BATCH_ROWS
+            )
         except duckdb.Error as second:
             raise _duckdb_error(path, second) from second
         notes.append("rows are shorter than the header (trailing fields left out): read as empty")
     staged.columns, staged.notes = names, notes
-    staged.n_rows = con.execute(f"SELECT count(*) FROM {STAGE}").fetchone()[0]
+    staged.n_rows = _register_stage(con, rows).num_rows
 
 
 def _duckdb_error(path: Path, error: duckdb.Error) -> IngestError:
@@ -316,8 +327,6 @@ def _stage_python_rows(
     con: duckdb.DuckDBPyConnection, rows: list[tuple[int, dict[str, str | None]]]
 ) -> tuple[list[str], int]:
     """Stage (line, fields) rows; columns are the union of field names in first-seen order."""
-    import pyarrow as pa
-
     names: dict[str, str] = {}
     for _, fields in rows:
         for name in fields:
@@ -332,13 +341,17 @@ def _stage_python_rows(
             **{c: pa.array([fields.get(c) for _, fields in rows], pa.string()) for c in columns},
         }
     )
-    con.execute(f"DROP TABLE IF EXISTS {STAGE}")
-    con.register("ingest_stage_arrow", table)
-    try:
-        con.execute(f"CREATE TEMP TABLE {STAGE} AS SELECT * FROM ingest_stage_arrow")
-    finally:
-        con.unregister("ingest_stage_arrow")
-    return columns, len(rows)
+    return columns, _register_stage(con, table).num_rows
+
+
+def _register_stage(con: duckdb.DuckDBPyConnection, table: pa.Table) -> pa.Table:
+    """``table`` with its rows numbered (``_stage_row``, in the order they came), as the stage."""
+    numbers = np.arange(1, table.num_rows + 1, dtype=np.int32)
+    chunks, start = [], 0
+    for chunk in table.column(0).chunks:  # numbered batch by batch: the batches stay as they are
+        chunks.append(pa.array(numbers[start : start + len(chunk)]))
+        start += len(chunk)
+    return scratch.register(con, STAGE, table.append_column(ROW, pa.chunked_array(chunks, pa.int32())))
 
 
 def _local(tag: str) -> str:

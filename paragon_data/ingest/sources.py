@@ -17,7 +17,7 @@ from pathlib import Path
 
 import duckdb
 
-from paragon_data.ingest.parse import STAGE, stage_file
+from paragon_data.ingest.parse import ROW, STAGE, stage_file
 from paragon_data.workspace import Workspace, WorkspaceError, atomic_write_bytes, table_exists
 
 __all__ = ["SOURCES", "store_source", "source_rows"]
@@ -63,7 +63,7 @@ def _read_stored(path: Path, row_numbers: list[int]) -> dict[int, dict[str, str 
         mem.execute("CREATE TEMP TABLE wanted AS SELECT unnest(?::INTEGER[]) AS n", [sorted(set(row_numbers))])
         names = ", ".join('"' + c.replace('"', '""') + '"' for c in staged.columns)
         rows = mem.execute(
-            f"SELECT rowid + 1, {names} FROM {STAGE} WHERE rowid + 1 IN (SELECT n FROM wanted) ORDER BY rowid"
+            f"SELECT {ROW}, {names} FROM {STAGE} WHERE {ROW} IN (SELECT n FROM wanted) ORDER BY {ROW}"
         ).fetchall()
     return {row[0]: dict(zip(staged.columns, row[1:])) for row in rows}
 

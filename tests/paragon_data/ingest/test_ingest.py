@@ -111,6 +111,19 @@ def test_raw_rows_are_lossless_with_unknown_columns(ws, tmp_path) -> None:
     assert list(raw)[-2:] == ["Answer.comment", "Input.extra_field"]
 
 
+def test_a_column_named_like_the_stage_row_number_is_kept(ws, tmp_path) -> None:
+    rows = good_assignments(n_hits=1, workers=("W1",))
+    text = results_csv(rows).decode().splitlines()
+    text[0] += ',"_stage_row"'  # the name the stage gives each row's place in the file
+    text[1:] = [line + f',"{10 * (i + 1)}"' for i, line in enumerate(text[1:])]
+    path = write(tmp_path / "clash.csv", ("\r\n".join(text) + "\r\n").encode())
+    summary = ingest(ws, path)
+    assert any("'_stage_row'" in note for note in summary.notes)
+    raw = raw_rows(ws, "clash.csv")
+    assert sorted(raw) == list(range(1, len(text)))  # row numbers are the rows' places, not the column
+    assert [raw[n]["_stage_row#2"] for n in sorted(raw)] == [str(10 * n) for n in sorted(raw)]
+
+
 def test_real_exports_are_kept_raw_and_quarantined(ws) -> None:
     expected_rows = {"real_batch_results_alignment_2016.csv": 46, "real_batch_results_transcribe_2015.csv": 6,
                      "real_batch_results_survey_2023.csv": 23}  # fmt: skip

@@ -1,0 +1,34 @@
+"""Scratch tables of one ingest: query results kept as Arrow record batches, registered as views.
+
+DuckDB scans its own tables one row group (122,880 rows) per thread, so a temporary table of a
+100K-row file is read by a single thread, and every statement over it runs serially. The same
+rows held as Arrow record batches of ``BATCH_ROWS`` are scanned by every thread. A scratch table
+lives on the connection until :func:`drop`; nothing of it reaches the database file.
+"""
+
+from __future__ import annotations
+
+import duckdb
+import pyarrow as pa
+
+__all__ = ["BATCH_ROWS", "register", "keep", "drop"]
+
+BATCH_ROWS = 8192  # rows per record batch: the unit of a parallel scan
+
+
+def register(con: duckdb.DuckDBPyConnection, name: str, table: pa.Table) -> pa.Table:
+    """Make ``table`` readable from SQL as ``name`` on ``con`` (replacing an earlier one)."""
+    con.register(name, table)
+    return table
+
+
+def keep(con: duckdb.DuckDBPyConnection, name: str, query: str, params: list | None = None) -> pa.Table:
+    """Run ``query`` and keep its rows, in their order, as the scratch table ``name``."""
+    con.complete()  # a relation cannot start while an earlier execute() result is unread
+    return register(con, name, con.sql(query, params=params).to_arrow_table(BATCH_ROWS))
+
+
+def drop(con: duckdb.DuckDBPyConnection, *names: str) -> None:
+    """Forget the scratch tables ``names`` (those never made are ignored)."""
+    for name in names:
+        con.unregister(name)
