@@ -59,6 +59,7 @@ from typing import Any, Callable
 
 import duckdb
 
+from paragon_data import scratch
 from paragon_data.catalog import KINDS, PALETTE
 from paragon_data.config import QCConfig, as_dict
 from paragon_data.instructions import plural
@@ -274,13 +275,13 @@ def run_qc(
                 pass
             raise
         finally:
-            for table in (
-                "qc_terms", "qc_rel_words", "qc_tokens", "qc_common", "qc_unseen", "qc_example_words",
-                "qc_model_scores", "qc_order", "qc_base", "qc_tok", "qc_seen", "qc_words", "qc_named", "qc_rel",
-                "qc_dup", "qc_near", "qc_example", "qc_failed", "qc_pre",
-            ):  # fmt: skip
+            for table in ("qc_terms", "qc_rel_words", "qc_common", "qc_unseen", "qc_example_words", "qc_model_scores"):
                 con.execute(f"DROP TABLE IF EXISTS temp.{table}")
             con.execute("DROP VIEW IF EXISTS temp.qc_eval")
+            scratch.drop(
+                con, "qc_order", "qc_base", "qc_tokens", "qc_tok", "qc_seen", "qc_named", "qc_rel", "qc_dup",
+                "qc_words", "qc_near", "qc_example", "qc_failed", "qc_pre",
+            )  # fmt: skip
     return QCResult(
         run_id=run_id,
         n_answers=result["n_answers"],
@@ -359,18 +360,22 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     counts), the later tables carry integers, hashes and word lists only, and joins run on
     ``aid``. Equal texts, tasks, workers and signatures are compared by their 64-bit hashes.
     """
-    # "Earlier" order on a narrow projection: sorting the wide rows would move every text.
-    con.execute(
-        """CREATE TEMP TABLE qc_order AS
-           SELECT an.answer_id, CAST(row_number() OVER (
-                      ORDER BY coalesce(s.submit_time, TIMESTAMP '1970-01-01'), an.answer_id) AS INTEGER) AS aid
-           FROM answers an LEFT JOIN assignments s USING (assignment_id)"""
+    # "Earlier" order on a narrow projection: sorting the wide rows would move every text. The
+    # assignment's seconds per pair come along, for answers whose HIT did not time each pair.
+    scratch.keep(
+        con,
+        "qc_order",
+        """SELECT an.answer_id, CAST(row_number() OVER (
+                      ORDER BY coalesce(s.submit_time, TIMESTAMP '1970-01-01'), an.answer_id) AS INTEGER) AS aid,
+                  s.work_time_seconds / nullif(s.n_pairs, 0) AS pair_seconds
+           FROM answers an LEFT JOIN assignments s USING (assignment_id)""",
     )
     # Everything read from the text is worked out here, once: the later tables carry no text.
     placeholder = _list(["{}", "n/a", "na", "none", "null", "nil", "-", "."])
-    con.execute(
-        f"""CREATE TEMP TABLE qc_base AS
-           WITH n AS (
+    scratch.keep(
+        con,
+        "qc_base",
+        f"""WITH n AS (
                SELECT *, length(regexp_replace(text, '[^A-Za-z]', '', 'g')) AS n_ascii_letters,
                       trim(regexp_replace(lower(text), '[^\\p{{L}}\\p{{N}}]+', ' ', 'g')) AS norm
                FROM (SELECT * REPLACE (coalesce(text, '') AS text) FROM answers)
@@ -380,7 +385,7 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                   CASE WHEN n.worker_id IS NOT NULL THEN hash(n.worker_id) END AS worker_h,
                   n.norm = '' OR list_contains({placeholder}, lower(trim(n.text))) AS no_text,
                   CASE WHEN n.norm = '' THEN [] ELSE string_split(n.norm, ' ') END AS tokens,
-                  coalesce(n.seconds, s.work_time_seconds / nullif(s.n_pairs, 0)) AS seconds,
+                  coalesce(n.seconds, q.pair_seconds) AS seconds,
                   n.seconds IS NULL AS seconds_estimated, n.n_ascii_letters,
                   -- letters: an ASCII text needs no Unicode regex (its letters are all a-z)
                   CASE WHEN strlen(n.text) = length(n.text) THEN n.n_ascii_letters
@@ -388,34 +393,34 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                   o.kind, o.colour, t.relation_1 AS relation,
                   hash(coalesce(o.kind, ''), coalesce(o.colour, ''), coalesce(t.signature, n.task_id)) AS sig_h
            FROM n JOIN qc_order q USING (answer_id)
-           LEFT JOIN assignments s USING (assignment_id)
            LEFT JOIN tasks t USING (task_id)
-           LEFT JOIN objects o ON o.scene_id = t.scene_id AND o.obj_index = t.target_index"""
+           LEFT JOIN objects o ON o.scene_id = t.scene_id AND o.obj_index = t.target_index""",
     )
-    con.execute("CREATE TEMP TABLE qc_tokens AS SELECT aid, unnest(tokens) AS token FROM qc_base")
+    scratch.keep(con, "qc_tokens", "SELECT aid, unnest(tokens) AS token FROM qc_base")
     # Per-answer word statistics: the word tables are small, the joins are on the token.
-    con.execute(
-        """CREATE TEMP TABLE qc_tok AS
-           SELECT k.aid, count(*) AS n_common FROM qc_tokens k JOIN qc_common c ON c.word = k.token GROUP BY 1"""
+    scratch.keep(
+        con,
+        "qc_tok",
+        """SELECT k.aid, count(*) AS n_common FROM qc_tokens k JOIN qc_common c ON c.word = k.token GROUP BY 1""",
     )
-    con.execute(
-        """CREATE TEMP TABLE qc_seen AS
-           SELECT k.aid, list(DISTINCT k.token) AS unseen FROM qc_tokens k JOIN qc_unseen u ON u.word = k.token
-           GROUP BY 1"""
+    scratch.keep(
+        con,
+        "qc_seen",
+        """SELECT k.aid, list(DISTINCT k.token) AS unseen FROM qc_tokens k JOIN qc_unseen u ON u.word = k.token
+           GROUP BY 1""",
     )
     # The target named exactly, or (terms and words of 4+ letters) with one typo ("mugg", "caan"):
     # the edit distance runs only for the answers that name no term exactly, once per distinct
     # (word, target), not once per answer.
-    con.execute(
-        """CREATE TEMP TABLE qc_named AS
-           SELECT DISTINCT k.aid FROM qc_tokens k JOIN qc_base b USING (aid)
-           JOIN qc_terms t ON t.kind = b.kind AND t.colour = b.colour AND t.term = k.token"""
-    )
-    con.execute(
-        """INSERT INTO qc_named
-           WITH c AS (
+    scratch.keep(
+        con,
+        "qc_named",
+        """WITH exact AS MATERIALIZED (
+               SELECT DISTINCT k.aid FROM qc_tokens k JOIN qc_base b USING (aid)
+               JOIN qc_terms t ON t.kind = b.kind AND t.colour = b.colour AND t.term = k.token
+           ), c AS (
                SELECT k.aid, k.token, b.kind, b.colour
-               FROM (SELECT aid, kind, colour FROM qc_base WHERE aid NOT IN (SELECT aid FROM qc_named)) b
+               FROM (SELECT aid, kind, colour FROM qc_base WHERE aid NOT IN (SELECT aid FROM exact)) b
                JOIN qc_tokens k USING (aid) WHERE length(k.token) >= 4
            ), typo AS (
                SELECT DISTINCT w.token, w.kind, w.colour
@@ -423,14 +428,17 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                JOIN qc_terms t ON t.kind = w.kind AND t.colour = w.colour AND length(t.term) >= 4
                WHERE damerau_levenshtein(w.token, t.term) <= 1
            )
-           SELECT DISTINCT c.aid FROM c JOIN typo USING (token, kind, colour)"""
+           SELECT aid FROM exact
+           UNION ALL
+           SELECT DISTINCT c.aid FROM c JOIN typo USING (token, kind, colour)""",
     )
     # Gold units: every group of the relation must be matched by a word of the answer; words of
     # 4+ letters may carry one typo ("nest to", "rigth"). The edit distance runs once per distinct
     # (word, relation word), not once per answer.
-    con.execute(
-        """CREATE TEMP TABLE qc_rel AS
-           WITH gold_tokens AS (
+    scratch.keep(
+        con,
+        "qc_rel",
+        """WITH gold_tokens AS (
                SELECT k.aid, k.token, b.relation FROM qc_tokens k JOIN qc_base b USING (aid) WHERE b.gold
            ), rel_match AS (
                SELECT DISTINCT t.token, w.relation, w.grp
@@ -445,13 +453,14 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
            )
            SELECT n.aid, bool_and(h.aid IS NOT NULL) AS relation_ok
            FROM need n LEFT JOIN have h USING (aid, relation, grp)
-           GROUP BY 1"""
+           GROUP BY 1""",
     )
     # Duplicates: an earlier answer with the same text for a task it cannot also describe
     # (another target or relations), or by another worker for the same task.
-    con.execute(
-        f"""CREATE TEMP TABLE qc_dup AS
-           WITH k AS (
+    scratch.keep(
+        con,
+        "qc_dup",
+        f"""WITH k AS (
                SELECT aid, norm_h, sig_h, task_h, worker_h FROM qc_base WHERE NOT blank
            ), {_first_other("text", ("norm_h",), "sig_h")}, {_first_other("task", ("norm_h", "task_h"), "worker_h")}
            SELECT k.aid,
@@ -460,23 +469,25 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                   coalesce(CASE WHEN k.worker_h <> task_1.a1 THEN task_1.f1 ELSE task_2.f2 END < k.aid
                            AND k.worker_h IS NOT NULL, false) AS dup_other_worker
            FROM k JOIN text_1 USING (norm_h) LEFT JOIN text_2 USING (norm_h)
-           LEFT JOIN task_1 USING (norm_h, task_h) LEFT JOIN task_2 USING (norm_h, task_h)"""
+           LEFT JOIN task_1 USING (norm_h, task_h) LEFT JOIN task_2 USING (norm_h, task_h)""",
     )
     # Near-duplicates: word-set Jaccard with earlier answers by other workers for the same task.
     # Sets whose sizes differ by more than the threshold allows cannot reach it (J <= min/max):
     # such pairs are not compared, which changes no flag.
     near, copy = config.near_duplicate_jaccard, config.copy_example_jaccard
-    con.execute(
-        """CREATE TEMP TABLE qc_words AS
-           SELECT *, len(words) AS n FROM (
+    scratch.keep(
+        con,
+        "qc_words",
+        """SELECT *, len(words) AS n FROM (
                SELECT aid, worker_h, batch_id, task_h, norm_h,
                       -- the first of each word (list_distinct is several times slower)
                       list_filter(tokens, lambda t, i: list_position(tokens, t) = i) AS words
-               FROM qc_base WHERE NOT blank)"""
+               FROM qc_base WHERE NOT blank)""",
     )
-    con.execute(
-        f"""CREATE TEMP TABLE qc_near AS
-           WITH c AS (
+    scratch.keep(
+        con,
+        "qc_near",
+        f"""WITH c AS (
                SELECT x.aid, y.aid AS other, {_shared("x.words", "y.words")} AS i, x.n AS na, y.n AS nb
                FROM qc_words x JOIN qc_words y
                  ON x.task_h = y.task_h AND y.aid < x.aid AND x.worker_h IS DISTINCT FROM y.worker_h
@@ -487,18 +498,19 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                FROM c WHERE i > 0 GROUP BY 1
            )
            SELECT best.aid, b.answer_id AS near_of, best.near_score
-           FROM best JOIN qc_base b ON b.aid = best.other"""
+           FROM best JOIN qc_base b ON b.aid = best.other""",
     )
     # Copies of a batch's examples: the same Jaccard against each example's word set.
-    con.execute(
-        f"""CREATE TEMP TABLE qc_example AS
-           WITH e AS (SELECT batch_id, example, list(DISTINCT token) AS words FROM qc_example_words GROUP BY 1, 2),
+    scratch.keep(
+        con,
+        "qc_example",
+        f"""WITH e AS (SELECT batch_id, example, list(DISTINCT token) AS words FROM qc_example_words GROUP BY 1, 2),
            c AS (
                SELECT w.aid, {_shared("w.words", "e.words")} AS i, w.n AS na, len(e.words) AS ne
                FROM qc_words w JOIN e USING (batch_id)
                WHERE least(w.n, len(e.words)) >= {copy} * greatest(w.n, len(e.words))
            )
-           SELECT aid, max(i / (na + ne - i)) AS example_score FROM c GROUP BY 1"""
+           SELECT aid, max(i / (na + ne - i)) AS example_score FROM c GROUP BY 1""",
     )
     con.execute(
         f"""CREATE TEMP VIEW qc_eval AS
@@ -589,14 +601,15 @@ def _failures(con: duckdb.DuckDBPyConnection, config: QCConfig, rules: dict[str,
     ]
     failures = f"list_filter([{', '.join(items)}], lambda f: f IS NOT NULL)" if items else "[]"
     model = "m.success" if with_model else "CAST(NULL AS DOUBLE)"
-    con.execute(
-        f"""CREATE TEMP TABLE qc_failed AS
-            SELECT *, list_contains(list_transform(failures, lambda f: f.action), 'reject') AS rejected,
+    scratch.keep(
+        con,
+        "qc_failed",
+        f"""SELECT *, list_contains(list_transform(failures, lambda f: f.action), 'reject') AS rejected,
                    list_contains(list_transform(failures, lambda f: f.rule), 'failed_gold') AS gold_failed
             FROM (SELECT aid, answer_id, assignment_id, position, worker_id, source, seconds, gold, f_empty,
                          {failures} AS failures
                   FROM (SELECT e.*, {model} AS model_success FROM qc_eval e
-                        {"LEFT JOIN qc_model_scores m USING (answer_id)" if with_model else ""}))"""
+                        {"LEFT JOIN qc_model_scores m USING (answer_id)" if with_model else ""}))""",
     )
 
 
@@ -658,16 +671,17 @@ def _ordered_string_agg(value: str, order: str, sep: str, where: str = "true") -
 def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: datetime) -> dict[str, int]:
     # Each answer by its own failures and its worker first (qc_pre), then the assignments, then
     # the answers again, since a rejected assignment or a person's approval changes them.
-    con.execute(
-        """CREATE TEMP TABLE qc_pre AS
-        SELECT *, concat_ws('; ', own, CASE WHEN flagged THEN 'worker flagged: ' || flag_reasons END) AS reasons
+    scratch.keep(
+        con,
+        "qc_pre",
+        """SELECT *, concat_ws('; ', own, CASE WHEN flagged THEN 'worker flagged: ' || flag_reasons END) AS reasons
         FROM (SELECT f.answer_id, f.assignment_id, f.position,
                      CASE WHEN f.rejected THEN 'reject'
                           WHEN len(f.failures) > 0 OR coalesce(w.flagged, false) THEN 'review'
                           ELSE 'approve' END AS decision,
                      nullif(array_to_string(list_transform(f.failures, lambda x: x.reason), '; '), '') AS own,
                      coalesce(w.flagged, false) AS flagged, w.flag_reasons
-              FROM qc_failed f LEFT JOIN qc_workers w USING (worker_id))"""
+              FROM qc_failed f LEFT JOIN qc_workers w USING (worker_id))""",
     )
     con.execute("DELETE FROM qc_decisions")
     # A pair says "worker flagged" only: the assignment gives the worker's reasons once, at the end.

@@ -39,7 +39,7 @@ from typing import Iterable
 
 import duckdb
 
-from paragon_data.ingest import scratch
+from paragon_data import scratch
 from paragon_data.ingest.mturk_values import sql_macros, sql_time
 from paragon_data.ingest.parse import ROW, STAGE, StagedFile, stage_file, stage_line_numbers
 from paragon_data.ingest.sources import store_source

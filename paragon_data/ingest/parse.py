@@ -33,7 +33,7 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 
-from paragon_data.ingest import scratch
+from paragon_data import scratch
 
 __all__ = [
     "IngestError",
