@@ -127,9 +127,8 @@ def ingest_file(con: duckdb.DuckDBPyConnection, path: Path, root: Path) -> FileS
             con.execute("ROLLBACK")
             raise
     finally:
-        scratch.drop(con, STAGE, "ingest_rows", "ingest_pairs")
+        scratch.drop(con, STAGE, "ingest_rows", "ingest_pairs", "ingest_current")
         for table in (
-            "ingest_current",
             "ingest_mapped",
             "ingest_old_quarantine",
             "ingest_lines",
@@ -156,9 +155,10 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path,
     summary.stored_path = stored_path
 
     rank_new, rank_old = _STATUS_RANK.format("c.status"), _STATUS_RANK.format("a.status")
-    con.execute(
-        f"""CREATE TEMP TABLE ingest_current AS
-            SELECT c.*, a.first_ingested_at AS _first_ingested_at, b.batch_id, coalesce(b.n_pairs, 0) AS n_pairs,
+    scratch.keep(
+        con,
+        "ingest_current",
+        f"""SELECT c.*, a.first_ingested_at AS _first_ingested_at, b.batch_id, coalesce(b.n_pairs, 0) AS n_pairs,
                    CASE WHEN a.assignment_id IS NULL THEN 'new'
                         WHEN a.version_hash = c._version THEN 'unchanged'
                         WHEN c._version IN (SELECT version_hash FROM assignment_history h
@@ -169,7 +169,7 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path,
                   WHERE _row_number IN {_last_rows("assignment_id")}) c  -- the pairs stay in ingest_rows
             LEFT JOIN assignments a USING (assignment_id)
             LEFT JOIN (SELECT _row_number, min(batch_id) AS batch_id, count(*) FILTER (WHERE position > 0) AS n_pairs
-                       FROM ingest_pairs GROUP BY 1) b USING (_row_number)"""
+                       FROM ingest_pairs GROUP BY 1) b USING (_row_number)""",
     )
     outcomes = dict(con.execute("SELECT _outcome, count(*) FROM ingest_current GROUP BY 1").fetchall())
     summary.assignments_new = outcomes.get("new", 0)
