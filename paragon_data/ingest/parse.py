@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import duckdb
-import numpy as np
 import pyarrow as pa
 
 from paragon_data import scratch
@@ -345,11 +344,17 @@ def _stage_python_rows(
 
 
 def _register_stage(con: duckdb.DuckDBPyConnection, table: pa.Table) -> pa.Table:
-    """``table`` with its rows numbered (``_stage_row``, in the order they came), as the stage."""
-    numbers = np.arange(1, table.num_rows + 1, dtype=np.int32)
+    """``table`` with its rows numbered (``_stage_row``, in the order they came), as the stage.
+
+    The numbers come from DuckDB, not from numpy or Python lists: converting those makes pyarrow
+    import pandas, a third of a second per command.
+    """
+    n = table.num_rows
+    numbers = con.sql("SELECT CAST(range + 1 AS INTEGER) FROM range(?)", params=[n]).to_arrow_table(max(n, 1))
+    numbers = numbers.column(0).combine_chunks()
     chunks, start = [], 0
     for chunk in table.column(0).chunks:  # numbered batch by batch: the batches stay as they are
-        chunks.append(pa.array(numbers[start : start + len(chunk)]))
+        chunks.append(numbers.slice(start, len(chunk)))
         start += len(chunk)
     return scratch.register(con, STAGE, table.append_column(ROW, pa.chunked_array(chunks, pa.int32())))
 
