@@ -12,7 +12,7 @@ from __future__ import annotations
 import duckdb
 import pyarrow as pa
 
-__all__ = ["BATCH_ROWS", "register", "keep", "drop"]
+__all__ = ["BATCH_ROWS", "fetch", "register", "keep", "drop"]
 
 BATCH_ROWS = 8192  # rows per record batch: the unit of a parallel scan
 
@@ -23,10 +23,15 @@ def register(con: duckdb.DuckDBPyConnection, name: str, table: pa.Table) -> pa.T
     return table
 
 
+def fetch(con: duckdb.DuckDBPyConnection, query: str, params: list | None = None) -> pa.Table:
+    """Run ``query``; its rows, in their order, as Arrow record batches of ``BATCH_ROWS``."""
+    con.complete()  # a relation cannot start while an earlier execute() result is unread
+    return con.sql(query, params=params).to_arrow_table(BATCH_ROWS)
+
+
 def keep(con: duckdb.DuckDBPyConnection, name: str, query: str, params: list | None = None) -> pa.Table:
     """Run ``query`` and keep its rows, in their order, as the scratch table ``name``."""
-    con.complete()  # a relation cannot start while an earlier execute() result is unread
-    return register(con, name, con.sql(query, params=params).to_arrow_table(BATCH_ROWS))
+    return register(con, name, fetch(con, query, params))
 
 
 def drop(con: duckdb.DuckDBPyConnection, *names: str) -> None:

@@ -40,7 +40,7 @@ from typing import Iterable
 import duckdb
 
 from paragon_data import scratch
-from paragon_data.ingest.mturk_values import sql_macros, sql_time
+from paragon_data.ingest.mturk_values import sql_fast_time, sql_macros
 from paragon_data.ingest.parse import ROW, STAGE, StagedFile, stage_file, stage_line_numbers
 from paragon_data.ingest.sources import store_source
 from paragon_data.workspace import table_exists
@@ -110,8 +110,8 @@ def ingest_file(con: duckdb.DuckDBPyConnection, path: Path, root: Path) -> FileS
     started = time.perf_counter()
     con.execute(sql_macros())
     try:
-        # Staging and mapping only touch temporary tables: a failed read must not abort the
-        # transaction, and DuckDB builds large temporary tables much faster outside one.
+        # Staging and mapping only make scratch tables: a failed read must not abort the
+        # transaction, and they are built faster outside one.
         staged = stage_file(con, path)
         with ThreadPoolExecutor(max_workers=1) as pool:
             # The copy is written while DuckDB types the rows (a file write lets go of the GIL).
@@ -381,8 +381,9 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
                     f"SELECT {_ident(src)} FROM {STAGE} WHERE {_ident(src)} <> '' LIMIT 200"
                 ).fetchall()
             ]
-        time_exprs.append(f"{sql_time(c(src), samples)} AS {dst}")
-    times = ", ".join(time_exprs)
+        time_exprs.append(f"{sql_fast_time(c(src), samples)} AS _tf_{dst}")
+    times = ", ".join(time_exprs)  # the fast path; the times themselves are made from it in u
+    full_times = "".join(f", mturk_time_or(_tf_{dst}, _t_{src}) AS {dst}" for dst, src in TIME_COLUMNS.items())
     checks = [
         f"({src} IS NOT NULL AND {dst} IS NULL)"
         for dst, src in zip(TIME_COLUMNS, ("_t_" + v for v in TIME_COLUMNS.values()))
@@ -433,7 +434,7 @@ def _build_rows(con: duckdb.DuckDBPyConnection, staged: StagedFile, columns: set
                 SELECT *, {", ".join(pair_cols) + "," if pair_cols else ""}
                        nullif(trim({answer("batch_id")}), '') AS _answer_batch,
                        nullif(trim({answer("hit_id")}), '') AS _answer_hit,
-                       (_ta IS NOT NULL AND _av IS NULL) AS _task_answers_invalid
+                       (_ta IS NOT NULL AND _av IS NULL) AS _task_answers_invalid{full_times}
                 FROM t
             ), v AS (
                 SELECT *{pair_given} FROM u

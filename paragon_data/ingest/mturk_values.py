@@ -117,7 +117,8 @@ def _sql_str(text: str) -> str:
 def sql_macros() -> str:
     """``CREATE OR REPLACE TEMP MACRO`` statements mirroring the parsers above.
 
-    ``mturk_time(s)`` -> TIMESTAMP (UTC), ``mturk_reward(s)`` -> DECIMAL(10, 2),
+    ``mturk_time(s)`` -> TIMESTAMP (UTC) (``mturk_time_or(fast, s)``: ``fast`` unless it is NULL
+    and ``s`` is not), ``mturk_reward(s)`` -> DECIMAL(10, 2),
     ``mturk_rate(s)`` -> DOUBLE, ``mturk_rate_approved(s)`` / ``mturk_rate_total(s)`` -> INTEGER,
     ``mturk_channel(annotation)`` / ``mturk_batch(annotation)`` -> VARCHAR.
     """
@@ -164,6 +165,8 @@ CREATE OR REPLACE TEMP MACRO mturk_time_trimmed(s) AS (
          WHEN mturk_java_time_fast(s) IS NOT NULL THEN mturk_java_time_fast(s)
          ELSE mturk_java_time(s) END);
 CREATE OR REPLACE TEMP MACRO mturk_time(s) AS (mturk_time_trimmed(trim(s)));
+CREATE OR REPLACE TEMP MACRO mturk_time_or(fast, s) AS (
+    CASE WHEN fast IS NOT NULL OR s IS NULL THEN fast ELSE mturk_time(s) END);
 CREATE OR REPLACE TEMP MACRO mturk_reward(s) AS (
     TRY_CAST(nullif(regexp_extract(trim(coalesce(s, '')), {_sql_str(REWARD_RE)}, 1), '') AS DECIMAL(10, 2)));
 CREATE OR REPLACE TEMP MACRO mturk_rate_approved(s) AS (
@@ -204,15 +207,16 @@ def dominant_time_format(samples: list[str]) -> tuple[str, float] | None:
     return max(counts, key=counts.get) if counts else None
 
 
-def sql_time(column: str, samples: list[str]) -> str:
-    """SQL for the UTC time of ``column`` (an expression), fast for the samples' dominant format."""
+def sql_fast_time(column: str, samples: list[str]) -> str:
+    """SQL for the UTC time of ``column`` (an expression) in the samples' dominant format, NULL in
+    any other; ``mturk_time_or(fast, column)`` completes it with the general macro.
+
+    The two are apart so that the fast value is a column when the fallback reads it: the
+    general macro is large, and inline (``coalesce(fast, mturk_time(s))``) it cost four times
+    the strptime on every row, empty ones included.
+    """
     fast = dominant_time_format(samples)
     if fast is None:
-        return f"mturk_time({column})"
+        return "CAST(NULL AS TIMESTAMP)"
     fmt, hours = fast
-    # coalesce evaluates the general macro only for the rows the fast format did not parse, and
-    # strptime runs once per value (a CASE WHEN fast IS NOT NULL THEN fast would run it twice).
-    return (
-        f"coalesce(try_strptime({column}, {_sql_str(fmt)}) - to_microseconds({round(hours * 3600e6)}), "
-        f"mturk_time({column}))"
-    )
+    return f"try_strptime({column}, {_sql_str(fmt)}) - to_microseconds({round(hours * 3600e6)})"

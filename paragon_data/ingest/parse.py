@@ -289,7 +289,7 @@ def _stage_csv(con: duckdb.DuckDBPyConnection, staged: StagedFile, data: bytes) 
     staged.quoted_newlines = data.count(b"\n") - trailing - (staged.header_lines - 1) > 0
     scratch.drop(con, STAGE)
     try:
-        rows = con.sql(f"SELECT * FROM {source})").to_arrow_table(scratch.BATCH_ROWS)
+        rows = scratch.fetch(con, f"SELECT * FROM {source})")
     except duckdb.Error as error:
         text = str(error)
         short = re.search(r"Expected Number of Columns: (\d+) Found: (\d+)", text)
@@ -302,9 +302,7 @@ def _stage_csv(con: duckdb.DuckDBPyConnection, staged: StagedFile, data: bytes) 
         if problem:
             raise problem from error
         try:
-            rows = con.sql(f"SELECT * FROM {source}, null_padding=true, parallel=false)").to_arrow_table(
-                scratch.BATCH_ROWS
-            )
+            rows = scratch.fetch(con, f"SELECT * FROM {source}, null_padding=true, parallel=false)")
         except duckdb.Error as second:
             raise _duckdb_error(path, second) from second
         notes.append("rows are shorter than the header (trailing fields left out): read as empty")
@@ -349,8 +347,7 @@ def _register_stage(con: duckdb.DuckDBPyConnection, table: pa.Table) -> pa.Table
     The numbers come from DuckDB, not from numpy or Python lists: converting those makes pyarrow
     import pandas, a third of a second per command.
     """
-    n = table.num_rows
-    numbers = con.sql("SELECT CAST(range + 1 AS INTEGER) FROM range(?)", params=[n]).to_arrow_table(max(n, 1))
+    numbers = scratch.fetch(con, "SELECT CAST(range + 1 AS INTEGER) FROM range(?)", [table.num_rows])
     numbers = numbers.column(0).combine_chunks()
     chunks, start = [], 0
     for chunk in table.column(0).chunks:  # numbered batch by batch: the batches stay as they are

@@ -15,8 +15,8 @@ from paragon_data.ingest.mturk_values import (
     parse_rate,
     parse_reward,
     parse_time,
+    sql_fast_time,
     sql_macros,
-    sql_time,
 )
 
 TIMES = {
@@ -47,8 +47,9 @@ def con():
 def test_times_python_and_sql_agree(con, text) -> None:
     assert parse_time(text) == TIMES[text]
     assert con.execute("SELECT mturk_time(?)", [text]).fetchone()[0] == TIMES[text]
-    fast = sql_time("t", [text, "Wed Sep 14 20:25:02 PDT 2016"])  # the fast path of a PDT file
-    assert con.execute(f"SELECT {fast} FROM (SELECT CAST(? AS VARCHAR) AS t)", [text]).fetchone()[0] == TIMES[text]
+    fast = sql_fast_time("t", [text, "Wed Sep 14 20:25:02 PDT 2016"])  # the fast path of a PDT file
+    query = f"SELECT mturk_time_or({fast}, t) FROM (SELECT nullif(trim(CAST(? AS VARCHAR)), '') AS t)"
+    assert con.execute(query, [text]).fetchone()[0] == TIMES[text]
 
 
 def test_java_time_round_trip() -> None:
