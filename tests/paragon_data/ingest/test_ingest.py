@@ -111,6 +111,15 @@ def test_raw_rows_are_lossless_with_unknown_columns(ws, tmp_path) -> None:
     assert list(raw)[-2:] == ["Answer.comment", "Input.extra_field"]
 
 
+def test_a_header_without_rows_ingests_nothing_and_is_kept(ws, tmp_path) -> None:
+    header = results_csv(good_assignments(n_hits=1, workers=("W1",))).split(b"\r\n")[0] + b"\r\n"
+    path = write(tmp_path / "empty.csv", header)
+    summary = ingest(ws, path)
+    assert (summary.rows, summary.assignments_new, summary.answers, summary.quarantined) == (0, 0, 0, 0)
+    assert ws.resolve(summary.stored_path).read_bytes() == header
+    assert ingest(ws, path).assignments_unchanged == 0  # again: still nothing, no error
+
+
 def test_a_column_named_like_the_stage_row_number_is_kept(ws, tmp_path) -> None:
     rows = good_assignments(n_hits=1, workers=("W1",))
     text = results_csv(rows).decode().splitlines()
