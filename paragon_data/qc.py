@@ -210,6 +210,8 @@ def _words_table(con: duckdb.DuckDBPyConnection, name: str, rows: list[tuple], c
         con.execute(f"INSERT INTO {name} SELECT {', '.join('unnest(?)' for _ in lists)}", lists)
 
 
+MODEL_CHECK_PASS = 0.5  # success (weight of satisfying particles) from which an answer passes the model check
+
 # Model execution check: (workspace, checkpoint, answers [(answer_id, task_id, text)]) -> {answer_id: success}
 ModelCheck = Callable[[Workspace, str, list[tuple[str, str, str]]], dict[str, float]]
 
@@ -238,7 +240,7 @@ def run_qc(
             model_scores = model_check(workspace, model_checkpoint, pending)
         with_model = model_checkpoint is not None
         try:
-            # The rules work on temporary tables only; the transaction covers what is stored.
+            # The rules work on temporary and scratch tables only; the transaction covers what is stored.
             _prepare(con, config, examples, targets, model_scores)
             _evaluate(con, config)
             _failures(con, config, rules, with_model)
@@ -575,7 +577,7 @@ def _condition(rule: str, config: QCConfig) -> str:
     if rule == "copy_of_example":
         return f"coalesce(example_score >= {config.copy_example_jaccard}, false)"
     if rule == "model_check":
-        return "coalesce(NOT model_success >= 0.5, false)"  # as qc_model_checks.satisfied
+        return f"coalesce(NOT model_success >= {MODEL_CHECK_PASS}, false)"  # as qc_model_checks.satisfied
     return f"f_{rule}"
 
 
@@ -760,8 +762,8 @@ def _store_model_checks(con: duckdb.DuckDBPyConnection, run_id: int, checkpoint:
     """Record the execution check (its failures are flags of the rule ``model_check``, for review only)."""
     con.execute("DELETE FROM qc_model_checks")
     con.execute(
-        "INSERT INTO qc_model_checks SELECT answer_id, ?, ?, success, success >= 0.5 FROM qc_model_scores "
-        "ORDER BY answer_id",
+        f"INSERT INTO qc_model_checks SELECT answer_id, ?, ?, success, success >= {MODEL_CHECK_PASS} "
+        "FROM qc_model_scores ORDER BY answer_id",
         [run_id, checkpoint],
     )
 
