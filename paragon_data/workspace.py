@@ -27,6 +27,13 @@ DB_NAME = "paragon.duckdb"
 FOLDERS = ("images", "hits", "checkpoints", "reports", "cache", "logs")
 SCHEMA_VERSION = "2"
 LOCK_WAIT_S = 120.0  # how long a command waits for another process's hold on the database
+# Rows per row group of what paragon writes (DuckDB's default is 122,880). DuckDB scans a table
+# one row group per thread and writes a transaction's full row groups straight to the file while
+# it runs; smaller than the default, a 100K-row table of ingest or QC is scanned by every core and
+# committed without a pass through the write-ahead log. DuckDB does not store this in the file, so
+# every connection sets it (``_open``).
+ROW_GROUP_SIZE = 32_768
+ALIAS = "paragon"  # the workspace database's name on a connection (its default catalog)
 
 
 class WorkspaceError(RuntimeError):
@@ -74,12 +81,28 @@ class Workspace:
             con.close()
 
 
+def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
+    """A connection whose default database is the workspace file at ``path``, attached with
+    ``ROW_GROUP_SIZE``; spilled intermediates go beside it (``<file>.tmp``), as for a file opened
+    directly."""
+    con = duckdb.connect()
+    try:
+        con.execute("SET temp_directory = ?", [f"{path}.tmp"])
+        option = "READ_ONLY" if read_only else f"ROW_GROUP_SIZE {ROW_GROUP_SIZE}"
+        con.execute(f"ATTACH ? AS {ALIAS} ({option})", [str(path)])
+        con.execute(f"USE {ALIAS}")
+    except BaseException:
+        con.close()
+        raise
+    return con
+
+
 def _connect_waiting(path: Path, read_only: bool, wait_s: float) -> duckdb.DuckDBPyConnection:
     deadline = time.monotonic() + wait_s
     delay = 0.05
     while True:
         try:
-            return duckdb.connect(str(path), read_only=read_only)
+            return _open(path, read_only)
         except duckdb.IOException as error:
             if "lock" not in str(error).lower():
                 raise
@@ -95,7 +118,9 @@ def _connect_waiting(path: Path, read_only: bool, wait_s: float) -> duckdb.DuckD
 def table_exists(con: duckdb.DuckDBPyConnection, name: str) -> bool:
     """Whether the workspace database has table or view ``name`` (temporary ones do not count)."""
     row = con.execute(
-        "SELECT count(*) FROM information_schema.tables WHERE table_name = ? AND table_schema = 'main'", [name]
+        "SELECT count(*) FROM information_schema.tables "
+        "WHERE table_name = ? AND table_schema = 'main' AND table_catalog = current_database()",
+        [name],
     ).fetchone()
     return bool(row and row[0])
 

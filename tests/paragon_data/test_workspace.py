@@ -82,3 +82,17 @@ def test_a_second_process_waits_for_the_database_then_says_who_holds_it(make_wor
         assert con.execute("SELECT count(*) FROM schema_info").fetchone()[0] >= 1
     assert time.monotonic() - started > 0.5
     holder.wait(timeout=10)
+
+
+def test_the_workspace_is_written_in_row_groups_every_core_scans(make_workspace) -> None:
+    from paragon_data.workspace import ROW_GROUP_SIZE
+
+    ws = make_workspace()
+    with ws.connect() as con:
+        con.execute("CREATE TABLE many AS SELECT range AS i, 'row ' || range AS s FROM range(100000)")
+        assert con.execute("SELECT current_setting('temp_directory')").fetchone()[0] == f"{ws.db_path}.tmp"
+    with ws.connect(read_only=True) as con:  # what was written, as stored in the file
+        groups = con.execute("SELECT count(DISTINCT row_group_id) FROM pragma_storage_info('many')").fetchone()[0]
+        assert con.execute("SELECT count(*), sum(i) FROM many").fetchone() == (100_000, 4_999_950_000)
+    assert groups == -(-100_000 // ROW_GROUP_SIZE) > 1
+    assert not (ws.db_path.parent / f"{ws.db_path.name}.wal").exists()
