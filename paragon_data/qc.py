@@ -373,12 +373,14 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
            FROM answers an LEFT JOIN assignments s USING (assignment_id)""",
     )
     # Everything read from the text is worked out here, once: the later tables carry no text.
+    # Letters are counted as the length a text loses when its runs of letters go (one regex match
+    # per word, not one per other character).
     placeholder = _list(["{}", "n/a", "na", "none", "null", "nil", "-", "."])
     scratch.keep(
         con,
         "qc_base",
         f"""WITH n AS (
-               SELECT *, length(regexp_replace(text, '[^A-Za-z]', '', 'g')) AS n_ascii_letters,
+               SELECT *, length(text) - length(regexp_replace(text, '[A-Za-z]+', '', 'g')) AS n_ascii_letters,
                       trim(regexp_replace(lower(text), '[^\\p{{L}}\\p{{N}}]+', ' ', 'g')) AS norm
                FROM (SELECT * REPLACE (coalesce(text, '') AS text) FROM answers)
            )
@@ -391,7 +393,7 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                   n.seconds IS NULL AS seconds_estimated, n.n_ascii_letters,
                   -- letters: an ASCII text needs no Unicode regex (its letters are all a-z)
                   CASE WHEN strlen(n.text) = length(n.text) THEN n.n_ascii_letters
-                       ELSE length(regexp_replace(n.text, '[^\\p{{L}}]', '', 'g')) END AS n_letters,
+                       ELSE length(n.text) - length(regexp_replace(n.text, '\\p{{L}}+', '', 'g')) END AS n_letters,
                   o.kind, o.colour, t.relation_1 AS relation,
                   hash(coalesce(o.kind, ''), coalesce(o.colour, ''), coalesce(t.signature, n.task_id)) AS sig_h
            FROM n JOIN qc_order q USING (answer_id)
