@@ -1,10 +1,11 @@
 """Scratch tables of ingest and QC: query results kept as Arrow record batches, registered as views.
 
-DuckDB scans its own tables one row group (122,880 rows) per thread, so a temporary table of a
-100K-row file (or of 100K answers) is read by a single thread, and every statement over it runs
-serially. The same rows held as Arrow record batches of ``BATCH_ROWS`` are scanned by every
-thread. A scratch table lives on the connection until :func:`drop`; nothing of it reaches the
-database file.
+DuckDB scans its own tables one row group per thread, and a temporary table's row groups hold
+122,880 rows (the workspace attaches its file with smaller ones, ``workspace.ROW_GROUP_SIZE``,
+but that does not reach the temporary catalog): a temporary table of a 100K-row file (or of 100K
+answers) is read by a single thread, and every statement over it runs serially. The same rows
+held as Arrow record batches of ``BATCH_ROWS`` are scanned by every thread. A scratch table lives
+on the connection until :func:`drop`; nothing of it reaches the database file.
 """
 
 from __future__ import annotations
