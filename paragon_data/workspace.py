@@ -31,7 +31,7 @@ LOCK_WAIT_S = 120.0  # how long a command waits for another process's hold on th
 # one row group per thread and writes a transaction's full row groups straight to the file while
 # it runs; smaller than the default, a 100K-row table of ingest or QC is scanned by every core and
 # committed without a pass through the write-ahead log. DuckDB does not store this in the file, so
-# every connection sets it (``_open``).
+# every connection that may write sets it (``_open``; a read-only one writes nothing).
 ROW_GROUP_SIZE = 32_768
 ALIAS = "paragon"  # the workspace database's name on a connection (its default catalog)
 

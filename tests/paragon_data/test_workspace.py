@@ -7,7 +7,15 @@ from pathlib import Path
 import pytest
 
 from paragon_data.config import ConfigError, GenerateConfig, load_config
-from paragon_data.workspace import CONFIG_NAME, DB_NAME, FOLDERS, WorkspaceError, init_workspace, open_workspace
+from paragon_data.workspace import (
+    CONFIG_NAME,
+    DB_NAME,
+    FOLDERS,
+    ROW_GROUP_SIZE,
+    WorkspaceError,
+    init_workspace,
+    open_workspace,
+)
 
 
 def test_init_creates_config_database_and_folders(tmp_path: Path) -> None:
@@ -85,8 +93,6 @@ def test_a_second_process_waits_for_the_database_then_says_who_holds_it(make_wor
 
 
 def test_the_workspace_is_written_in_row_groups_every_core_scans(make_workspace) -> None:
-    from paragon_data.workspace import ROW_GROUP_SIZE
-
     ws = make_workspace()
     with ws.connect() as con:
         con.execute("CREATE TABLE many AS SELECT range AS i, 'row ' || range AS s FROM range(100000)")
