@@ -781,7 +781,7 @@ def _record(con, ws: Workspace, manifest: dict[str, Any], folder: Path, staging:
             raise HitsError(f"task(s) {sorted(t[0] for t in taken)[:5]} were put into another batch meanwhile")
         created = datetime.fromisoformat(manifest["created_at"].replace("Z", "+00:00")).replace(tzinfo=None)
         con.execute(
-            "INSERT INTO hit_batches VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO hit_batches VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'write')",
             [
                 batch_id,
                 created,

@@ -80,7 +80,7 @@ def seed_workspace(ws: Workspace, n_scenes: int = 12, gold: Sequence[int] = (0, 
                 ],
             )
         con.execute(
-            "INSERT INTO hit_batches VALUES (?, ?, 'hits/b0000abcd', ?, 3, 3, 1.0, ?, ?, 0)",
+            "INSERT INTO hit_batches VALUES (?, ?, 'hits/b0000abcd', ?, 3, 3, 1.0, ?, ?, 0, 'write')",
             [BATCH, datetime(2026, 1, 1), json.dumps({"pairs_per_hit": 3}), (n_scenes + 2) // 3, n_scenes],
         )
         for i in range(n_scenes):
