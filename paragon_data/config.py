@@ -107,6 +107,7 @@ class WorkspaceConfig:
     generate: GenerateConfig = field(default_factory=GenerateConfig)
     hits: HitsConfig = field(default_factory=lambda: HitsConfig())
     crowd: CrowdConfig = field(default_factory=lambda: CrowdConfig())
+    verify: VerifyConfig = field(default_factory=lambda: VerifyConfig())
     serve: ServeConfig = field(default_factory=lambda: ServeConfig())
     qc: QCConfig = field(default_factory=lambda: QCConfig())
     split: SplitConfig = field(default_factory=lambda: SplitConfig())
@@ -213,6 +214,39 @@ class HitsConfig:
         for name in ("assignment_duration_seconds", "auto_approval_delay_seconds", "lifetime_seconds"):
             if getattr(self, name) < 30:
                 raise ConfigError(f"hits.{name}={getattr(self, name)}: expected at least 30 seconds")
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """How ``make-hits --kind verify`` builds verify batches (``[verify]`` in ``paragon.toml``):
+    people click where the object goes from another person's instruction. The rest of a verify
+    batch's settings (gold fraction, image URL, fair rate, limits, HIT times) come from ``[hits]``."""
+
+    units_per_hit: int = 5  # K: instructions (and gold units) shown in one HIT
+    verifiers: int = 2  # V: distinct people who follow each instruction (assignments per HIT)
+    reward_usd: float = 0.50  # paid per assignment, whole cents
+    seconds_per_unit: float = 20.0  # assumed time to read one instruction and click, for the pay estimate
+    max_reason_chars: int = 300  # longest optional reason a verifier may give
+    title: str = "Show a robot where an object goes (click on a picture, one short request at a time)"
+    description: str = "Read a request someone wrote for a robot and click where it asks the object to go."
+    keywords: str = "robot, instruction, click, picture, table, objects"
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.units_per_hit <= 20:
+            raise ConfigError(f"verify.units_per_hit={self.units_per_hit}: expected 1..20 units per HIT")
+        if not 1 <= self.verifiers <= 100:
+            raise ConfigError(f"verify.verifiers={self.verifiers}: expected 1..100 verifiers per instruction")
+        cents = self.reward_usd * 100
+        if not (0.01 <= self.reward_usd <= 100.0) or abs(cents - round(cents)) > 1e-6:
+            raise ConfigError(
+                f"verify.reward_usd={self.reward_usd}: expected whole cents from 0.01 to 100.00 dollars per assignment"
+            )
+        if not 1.0 <= self.seconds_per_unit <= 3600.0:
+            raise ConfigError(f"verify.seconds_per_unit={self.seconds_per_unit}: expected 1..3600 seconds")
+        if not 1 <= self.max_reason_chars <= 2000:
+            raise ConfigError(f"verify.max_reason_chars={self.max_reason_chars}: expected 1..2000")
+        if not self.title.strip() or not self.description.strip():
+            raise ConfigError("verify.title and verify.description must not be empty")
 
 
 @dataclass(frozen=True)

@@ -32,11 +32,12 @@ import os
 import re
 import shutil
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from decimal import ROUND_CEILING, ROUND_HALF_UP, Decimal
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import cv2
 import jinja2
@@ -268,39 +269,63 @@ def _cents(value: Decimal) -> Decimal:
 
 def cost_estimate(config: HitsConfig, n_hits: int) -> dict[str, Any]:
     """Rewards, MTurk fees and the hourly pay implied at ``seconds_per_pair``; a warning under the fair rate."""
-    reward = _cents(Decimal(str(config.reward_usd)))
-    fee_rate = Decimal("0.40") if config.assignments >= 10 else Decimal("0.20")
+    return pay_estimate(
+        reward_usd=config.reward_usd,
+        assignments=config.assignments,
+        units_per_hit=config.pairs_per_hit,
+        seconds_per_unit=config.seconds_per_pair,
+        fair_hourly_usd=config.fair_hourly_usd,
+        n_hits=n_hits,
+    )
+
+
+def pay_estimate(
+    *,
+    reward_usd: float,
+    assignments: int,
+    units_per_hit: int,
+    seconds_per_unit: float,
+    fair_hourly_usd: float,
+    n_hits: int,
+    unit: str = "pair",
+) -> dict[str, Any]:
+    """The cost of a batch of ``n_hits`` HITs of ``units_per_hit`` units (``unit`` names them:
+    "pair" for write batches, "unit" for verify batches): rewards, MTurk fees (``FEE_RULE``), the
+    hourly pay implied at ``seconds_per_unit`` and, under ``fair_hourly_usd``, a warning naming
+    the reward that would meet it."""
+    reward = _cents(Decimal(str(reward_usd)))
+    fee_rate = Decimal("0.40") if assignments >= 10 else Decimal("0.20")
     fee = max(Decimal("0.01"), _cents(reward * fee_rate))
-    assignments = n_hits * config.assignments
-    seconds_per_assignment = config.seconds_per_pair * config.pairs_per_hit
+    total_assignments = n_hits * assignments
+    seconds_per_assignment = seconds_per_unit * units_per_hit
     hourly = float(reward) * 3600.0 / seconds_per_assignment
-    fair = Decimal(str(config.fair_hourly_usd))
+    fair = Decimal(str(fair_hourly_usd))
     fair_reward = (fair * Decimal(str(seconds_per_assignment)) / Decimal(3600)).quantize(
         Decimal("0.01"), rounding=ROUND_CEILING
     )
     warning = None
-    if hourly < config.fair_hourly_usd:
+    if hourly < fair_hourly_usd:
         warning = (
-            f"a reward of ${reward} for {config.pairs_per_hit} pair(s) at {config.seconds_per_pair:g} s per pair "
+            f"a reward of ${reward} for {units_per_hit} {unit}(s) at {seconds_per_unit:g} s per {unit} "
             f"pays ${hourly:.2f}/h, under the fair rate of ${fair}/h ({FAIR_RATE_SOURCE}); "
             f"a reward of at least ${fair_reward} per assignment would meet it"
         )
     return {
         "currency": "USD",
         "reward_per_assignment": float(reward),
-        "assignments_per_hit": config.assignments,
+        "assignments_per_hit": assignments,
         "hits": n_hits,
-        "assignments": assignments,
-        "rewards_total": float(reward * assignments),
+        "assignments": total_assignments,
+        "rewards_total": float(reward * total_assignments),
         "fee_rule": FEE_RULE,
         "fee_rate": float(fee_rate),
         "fee_per_assignment": float(fee),
-        "fees_total": float(fee * assignments),
-        "total": float((reward + fee) * assignments),
-        "seconds_per_pair": config.seconds_per_pair,
+        "fees_total": float(fee * total_assignments),
+        "total": float((reward + fee) * total_assignments),
+        f"seconds_per_{unit}": seconds_per_unit,
         "seconds_per_assignment": seconds_per_assignment,
         "hourly_pay_usd": round(hourly, 2),
-        "fair_hourly_usd": config.fair_hourly_usd,
+        "fair_hourly_usd": fair_hourly_usd,
         "fair_rate_source": FAIR_RATE_SOURCE,
         "reward_for_fair_pay": float(fair_reward),
         "warning": warning,
@@ -523,7 +548,8 @@ def gold_checks(con, tasks: Iterable[Candidate]) -> dict[str, dict[str, Any]]:
 # --- the batch ---------------------------------------------------------------------------------
 
 
-def _now() -> datetime:
+def utc_now() -> datetime:
+    """Now in UTC, naive, to the second: a batch's ``created_at``."""
     return datetime.now(timezone.utc).replace(tzinfo=None, microsecond=0)
 
 
@@ -534,11 +560,14 @@ def _batch_id(ws: Workspace, task_ids: Sequence[str], config: HitsConfig) -> str
     return "b" + hashlib.sha256(text.encode()).hexdigest()[:8]
 
 
-def _url(base: str, relative: str) -> str:
+def image_url(base: str, relative: str) -> str:
+    """What input.csv names an image by: ``relative`` (``images/<name>``) under ``base`` (the
+    ``--image-base-url``), or ``relative`` itself when there is no base."""
     return relative if not base else f"{base.rstrip('/')}/{relative.split('/', 1)[1]}"
 
 
-def _csv_text(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+def input_csv_text(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+    """``input.csv``'s text in MTurk's dialect (every field quoted, CRLF)."""
     buffer = io.StringIO(newline="")
     writer = csv_writer(buffer)
     writer.writerow(header)
@@ -583,7 +612,7 @@ def build_batch(
             existing output folder, or unreadable images. Nothing is written then.
     """
     validate_request(config, n_tasks)
-    created = (now or _now()).replace(tzinfo=None)
+    created = (now or utc_now()).replace(tzinfo=None)
     rng = np.random.default_rng([config.seed, n_tasks, config.pairs_per_hit])
     with ws.connect() as con:
         candidates = uncollected_tasks(con, split)
@@ -592,12 +621,7 @@ def build_batch(
         hits = deal_into_hits(gold, others, config.pairs_per_hit, rng)
         task_ids = [c.task_id for hit in hits for c, _ in hit]
         batch_id = _batch_id(ws, task_ids, config)
-        folder = Path(out) if out is not None else ws.root / "hits" / batch_id
-        folder = folder.absolute()
-        if folder.exists():
-            raise HitsError(f"the output folder {folder} already exists; choose another --out or remove it")
-        if con.execute("SELECT count(*) FROM hit_batches WHERE batch_id = ?", [batch_id]).fetchone()[0]:
-            raise HitsError(f"batch {batch_id} is already recorded in {ws.db_path}")
+        folder = new_batch_folder(con, ws, batch_id, out)
         checks = gold_checks(con, gold)
         warnings: list[str] = []
         if len(gold) < gold_requested:
@@ -614,17 +638,12 @@ def build_batch(
         elif config.image_base_url.startswith("http://"):
             warnings.append("--image-base-url is http://: MTurk shows HITs over https, browsers may block the images")
         manifest = _manifest(ws, config, batch_id, created, hits, checks, gold_requested)
-        manifest["workspace"] = _workspace_reference(ws, folder)
+        manifest["workspace"] = workspace_reference(ws, folder)
         manifest["workspace_at"] = str(ws.root)
         manifest["warnings"] = warnings + ([manifest["cost"]["warning"]] if manifest["cost"]["warning"] else [])
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".tmp"))
-        try:
+        with staged(folder) as staging:
             _write_folder(ws, staging, manifest, hits)
-            _record(con, ws, manifest, folder, staging)
-        finally:
-            if staging.exists():
-                shutil.rmtree(staging, ignore_errors=True)
+            publish(con, ws, manifest, folder, staging, _insert_units, taken=_taken_tasks)
     categories: dict[str, int] = {}
     for hit in hits:
         for c, _ in hit:
@@ -669,8 +688,8 @@ def _manifest(
                 "category": c.category,
                 "before": names["before"],
                 "after": names["after"],
-                "before_url": _url(config.image_base_url, names["before"]),
-                "after_url": _url(config.image_base_url, names["after"]),
+                "before_url": image_url(config.image_base_url, names["before"]),
+                "after_url": image_url(config.image_base_url, names["after"]),
                 "source_before": c.before_path,
                 "source_after": c.after_path,
             }
@@ -727,13 +746,19 @@ def _write_folder(
             k = u["position"]
             values.update({f"task_id_{k}": u["task_id"], f"before_{k}": u["before_url"], f"after_{k}": u["after_url"]})
         rows.append([values[c] for c in columns])
-    (folder / INPUT_NAME).write_text(_csv_text(columns, rows), encoding="utf-8", newline="")
+    (folder / INPUT_NAME).write_text(input_csv_text(columns, rows), encoding="utf-8", newline="")
     (folder / LAYOUT_NAME).write_text(render_layout(manifest, env), encoding="utf-8")
     (folder / PREVIEW_NAME).write_text(render_preview(manifest, 0, env), encoding="utf-8")
     frame_height = manifest["settings"]["frame_height"]
     for entry, name in zip(manifest["hits"], manifest["files"]["questions"]):
         page = render_form_page(manifest, entry, action=EXTERNAL_SUBMIT_URL, mturk=True, env=env)
         (folder / name).write_text(html_question_xml(page, frame_height), encoding="utf-8")
+    write_manifest(folder, manifest)
+
+
+def write_manifest(folder: Path, manifest: Mapping[str, Any]) -> None:
+    """``batch.json`` into ``folder`` (written last, then the folder synced: a staged folder with a
+    manifest is complete)."""
     text = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
     (folder / MANIFEST_NAME).write_text(text, encoding="utf-8")
     fd = os.open(folder, os.O_RDONLY)
@@ -743,7 +768,7 @@ def _write_folder(
         os.close(fd)
 
 
-def _workspace_reference(ws: Workspace, folder: Path) -> str:
+def workspace_reference(ws: Workspace, folder: Path) -> str:
     """``batch.json``'s ``workspace``: relative to the batch folder when the batch lies inside the
     workspace (``../..``), so a moved or copied workspace keeps working; else absolute."""
     resolved = folder.resolve()
@@ -760,52 +785,101 @@ def batch_workspace(batch_dir: Path, manifest: Mapping[str, Any]) -> Path:
     return Path(manifest["workspace_at"])
 
 
-def _folder_reference(ws: Workspace, folder: Path) -> str:
+def folder_reference(ws: Workspace, folder: Path) -> str:
     """``hit_batches.folder``: relative to the workspace when inside it, else absolute."""
     resolved = folder.resolve()
     return resolved.relative_to(ws.root).as_posix() if resolved.is_relative_to(ws.root) else str(resolved)
 
 
-def _record(con, ws: Workspace, manifest: dict[str, Any], folder: Path, staging: Path) -> None:
-    """Insert the batch's rows and move the staged folder into place, all or nothing."""
+def new_batch_folder(con, ws: Workspace, batch_id: str, out: Path | None) -> Path:
+    """The absolute folder a new batch goes to (``out``, default ``<workspace>/hits/<batch_id>``);
+    HitsError when it exists or the batch is already recorded."""
+    folder = (Path(out) if out is not None else ws.root / "hits" / batch_id).absolute()
+    if folder.exists():
+        raise HitsError(f"the output folder {folder} already exists; choose another --out or remove it")
+    if con.execute("SELECT count(*) FROM hit_batches WHERE batch_id = ?", [batch_id]).fetchone()[0]:
+        raise HitsError(f"batch {batch_id} is already recorded in {ws.db_path}")
+    return folder
+
+
+@contextmanager
+def staged(folder: Path) -> Iterator[Path]:
+    """A fresh temporary folder beside ``folder`` to write a batch into; removed on the way out
+    unless ``publish`` moved it into place."""
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".tmp"))
+    try:
+        yield staging
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def _taken_tasks(con, manifest: Mapping[str, Any]) -> str | None:
+    task_ids = [u["task_id"] for h in manifest["hits"] for u in h["units"]]
+    taken = con.execute(
+        "SELECT task_id FROM hit_units WHERE task_id IN (SELECT unnest(?::VARCHAR[]))", [task_ids]
+    ).fetchall()
+    return f"task(s) {sorted(t[0] for t in taken)[:5]} were put into another batch meanwhile" if taken else None
+
+
+def _insert_units(con, manifest: Mapping[str, Any]) -> None:
+    con.executemany(
+        "INSERT INTO hit_units VALUES (?, ?, ?, ?, ?, ?, ?)",
+        [
+            [h["hit_id"], manifest["batch_id"], u["position"], u["task_id"], u["gold"], u["before"], u["after"]]
+            for h in manifest["hits"]
+            for u in h["units"]
+        ],
+    )
+
+
+def publish(
+    con,
+    ws: Workspace,
+    manifest: Mapping[str, Any],
+    folder: Path,
+    staging: Path,
+    insert_units: Callable[[Any, Mapping[str, Any]], None],
+    kind: str = "write",
+    taken: Callable[[Any, Mapping[str, Any]], str | None] | None = None,
+) -> None:
+    """Record a staged batch and move its folder into place, all or nothing.
+
+    In one transaction: ``taken`` (a reason the batch can no longer be made, or None) is asked
+    first, then the ``hit_batches`` row (of ``kind``) and the ``hits`` rows are inserted,
+    ``insert_units`` adds the kind's unit rows, ``staging`` is renamed to ``folder`` and the
+    transaction commits. Any failure rolls back and leaves no folder.
+    """
     batch_id = manifest["batch_id"]
     settings = manifest["settings"]
-    task_ids = [u["task_id"] for h in manifest["hits"] for u in h["units"]]
     con.execute("BEGIN TRANSACTION")
     checked = False  # the destination was found free: from here on, a folder there is ours
     try:
-        taken = con.execute(
-            "SELECT task_id FROM hit_units WHERE task_id IN (SELECT unnest(?::VARCHAR[]))", [task_ids]
-        ).fetchall()
-        if taken:
-            raise HitsError(f"task(s) {sorted(t[0] for t in taken)[:5]} were put into another batch meanwhile")
+        reason = taken(con, manifest) if taken is not None else None
+        if reason:
+            raise HitsError(reason)
         created = datetime.fromisoformat(manifest["created_at"].replace("Z", "+00:00")).replace(tzinfo=None)
         con.execute(
-            "INSERT INTO hit_batches VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'write')",
+            "INSERT INTO hit_batches VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             [
                 batch_id,
                 created,
-                _folder_reference(ws, folder),
+                folder_reference(ws, folder),
                 json.dumps(settings, sort_keys=True),
                 settings["pairs_per_hit"],
                 settings["assignments"],
                 settings["reward_usd"],
                 manifest["n_hits"],
-                manifest["n_pairs"],
+                sum(len(h["units"]) for h in manifest["hits"]),
                 manifest["seed"],
+                kind,
             ],
         )
         con.executemany(
             "INSERT INTO hits VALUES (?, ?, ?)", [[h["hit_id"], batch_id, h["hit_index"]] for h in manifest["hits"]]
         )
-        con.executemany(
-            "INSERT INTO hit_units VALUES (?, ?, ?, ?, ?, ?, ?)",
-            [
-                [h["hit_id"], batch_id, u["position"], u["task_id"], u["gold"], u["before"], u["after"]]
-                for h in manifest["hits"]
-                for u in h["units"]
-            ],
-        )
+        insert_units(con, manifest)
         if folder.exists():
             raise HitsError(f"the output folder {folder} appeared while the batch was being made")
         checked = True

@@ -3,7 +3,8 @@
 Routes (every one that shows or takes data needs a token; a wrong or missing one gets 403):
 
 - ``GET /a/{token}``: the annotator's current HIT (the same page as the HTMLQuestion, from
-  ``hits/form.html.j2``), or the completion page when nothing is left;
+  ``hits/form.html.j2``, or ``hits/verify_form.html.j2`` for a verify batch, whose HITs never go
+  to an author of their instructions), or the completion page when nothing is left;
 - ``POST /a/{token}/submit``: the HIT form; validated (400 with the reasons), stored in one
   committed transaction, then answered: 303 to the next HIT, or JSON for ``Accept: application/json``;
 - ``GET /a/{token}/next.json``: the current HIT as JSON, for scripted clients;
@@ -47,7 +48,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from hits import templates as hit_templates
 from paragon_data.serve import assign
-from paragon_data.serve.answers import AnswerError, answer_bounds, validate_answers
+from paragon_data.serve.answers import AnswerError, answer_bounds, validate_answers, validate_verify_answers
 from paragon_data.serve.arrivals import ArrivalLimits, ArrivalRefused, Arrivals
 from paragon_data.serve.batch import IMAGE_NAME, Batch, Hit, load_batch
 from paragon_data.serve.export import export_results
@@ -144,7 +145,8 @@ class Collector:
         self.settings = settings
         self.timeout_s = settings.timeout_minutes * 60.0
         self.min_chars, self.max_chars = answer_bounds(batch)
-        self.images = {name for hit in batch.hits for unit in hit.units for name in (unit.before, unit.after)}
+        self.images = {name for hit in batch.hits for unit in hit.units for name in (unit.before, unit.after) if name}
+        self.max_reason_chars = int(batch.setting("max_reason_chars", default=300))
         self.images_dir = batch.images_dir.resolve()
         self.env = jinja2.Environment(
             loader=jinja2.FileSystemLoader(str(hit_templates())),
@@ -170,8 +172,9 @@ class Collector:
         """A page with its Content-Security-Policy.
 
         ``trust_scripts``: allow the page's inline scripts by their hashes. Only for the HIT page,
-        which holds no worker text (batch ids, task ids, picture URLs and the requester's own
-        example); every other page runs no script at all (``script-src 'none'``).
+        whose scripts are the templates' own: the only worker text it holds (a verify HIT's
+        instructions) is autoescaped, so it can never form a ``<script>`` whose hash is allowed;
+        every other page runs no script at all (``script-src 'none'``).
         """
         html = self.env.get_template(name).render(**context)
         response = HTMLResponse(html, status_code=status)
@@ -191,34 +194,43 @@ class Collector:
     def forbidden(self, request: Request) -> Response:
         return self.error(request, 403, "This link is not valid. Check that you copied all of it.")
 
-    def hit_page(self, token: str, hit: Hit, nxt: assign.Next) -> Response:
-        base = f"/a/{token}"
-        units = [
-            {
-                "position": unit.position,
-                "task_id": unit.task_id,
-                "before": f"{base}/images/{unit.before}",
-                "after": f"{base}/images/{unit.after}",
-            }
-            for unit in hit.units
+    def unit_views(self, token: str, hit: Hit) -> list[dict]:
+        """The units of ``hit`` as its page and next.json show them, pictures by this server's URLs."""
+        base = f"/a/{token}/images"
+        if self.batch.kind == "verify":
+            return [
+                {"position": u.position, "task_id": u.task_id, "text": u.text, "before": f"{base}/{u.before}"}
+                for u in hit.units
+            ]
+        return [
+            {"position": u.position, "task_id": u.task_id, "before": f"{base}/{u.before}", "after": f"{base}/{u.after}"}
+            for u in hit.units
         ]
+
+    def hit_page(self, token: str, hit: Hit, nxt: assign.Next) -> Response:
         minutes = max(1, round((nxt.lease.expires_at - nxt.lease.accepted_at) / 60))
+        if self.batch.kind == "verify":
+            page = dict(form_page="verify_form.html.j2", author_hashes="", max_reason_chars=self.max_reason_chars)
+            default_title = "Show a robot where an object goes"
+        else:
+            page = dict(
+                form_page="form.html.j2", example=self.example, min_chars=self.min_chars, max_chars=self.max_chars
+            )
+            default_title = "Tell a robot how to tidy a table"
         return self.render(
             "serve/hit.html.j2",
             trust_scripts=True,
-            units=units,
+            units=self.unit_views(token, hit),
             batch_id=self.batch.batch_id,
             hit_id=hit.hit_id,
-            example=self.example,
-            min_chars=self.min_chars,
-            max_chars=self.max_chars,
-            title=str(self.batch.setting("title", default="Tell a robot how to tidy a table")),
-            action=f"{base}/submit",
+            title=str(self.batch.setting("title", default=default_title)),
+            action=f"/a/{token}/submit",
             hidden={},
             mturk=False,
             submit_label="Submit",
             done=nxt.submitted,
             minutes=minutes,
+            **page,
         )
 
     def finished_page(self, annotator, nxt: assign.Next) -> Response:
@@ -285,17 +297,10 @@ class Collector:
             body.update(
                 hit_id=hit.hit_id,
                 expires_at=datetime.fromtimestamp(nxt.lease.expires_at, tz=timezone.utc).isoformat(),
+                kind=self.batch.kind,
                 min_chars=self.min_chars,
                 max_chars=self.max_chars,
-                units=[
-                    {
-                        "position": u.position,
-                        "task_id": u.task_id,
-                        "before": f"/a/{token}/images/{u.before}",
-                        "after": f"/a/{token}/images/{u.after}",
-                    }
-                    for u in hit.units
-                ],
+                units=self.unit_views(token, hit),
             )
         return JSONResponse(body)
 
@@ -318,7 +323,10 @@ class Collector:
         if hit is None:
             return self.error(request, 400, f"hit_id {hit_ids[0][:40]!r} is not a HIT of this batch.")
         try:
-            clean = validate_answers(fields, self.batch, hit, self.min_chars, self.max_chars)
+            if self.batch.kind == "verify":
+                clean = validate_verify_answers(fields, self.batch, hit, self.max_reason_chars)
+            else:
+                clean = validate_answers(fields, self.batch, hit, self.min_chars, self.max_chars)
             outcome = await assign.submit_async(
                 self.store, self.batch, session_of(annotator), hit.hit_id, clean, self.settings.max_hits_per_annotator
             )
@@ -405,12 +413,23 @@ class Collector:
                         "annotator_id": row["annotator_id"],
                         "hit_id": row["hit_id"],
                         "task_id": unit.task_id,
-                        "instruction": answers.get(f"instruction_{unit.position}", ""),
+                        "instruction": self.answer_text(answers, unit.position),
                         "seconds": answers.get(f"seconds_{unit.position}", ""),
                         "pasted": answers.get(f"pasted_{unit.position}", ""),
                     }
                 )
         return progress, recent
+
+    def answer_text(self, answers: dict, k: int) -> str:
+        """What the admin page shows of unit k's answer: the instruction written, or a verify
+        answer's verdict, click and reason."""
+        if self.batch.kind != "verify":
+            return answers.get(f"instruction_{k}", "")
+        verdict = answers.get(f"verdict_{k}", "")
+        click = f" at ({answers.get(f'click_x_{k}', '')}, {answers.get(f'click_y_{k}', '')})"
+        where = click if verdict == "placed" else ""
+        reason = answers.get(f"reason_{k}", "")
+        return f"{verdict}{where}" + (f": {reason}" if reason else "")
 
     async def results_csv(self, request: Request) -> Response:
         if not await run_in_threadpool(self.is_admin, request):

@@ -4,6 +4,7 @@ Rules (each enforced inside one write transaction, so concurrent requests cannot
 
 - a HIT goes to at most A distinct annotators (A = ``assignments`` in batch.json): its slots are
   taken by submissions and by leases that have not timed out;
+- never to an annotator who wrote one of its instructions (verify batches: ``Hit.written_by``);
 - never twice to the same annotator: an annotator who submitted a HIT is never offered it again;
   one who holds an unexpired lease gets the same HIT (same assignment) back when reloading;
 - a lease not submitted within the timeout frees its slot and the HIT is offered again;
@@ -121,7 +122,7 @@ def _lease_work(
         waiting = 0
         for hit in batch.hits:
             own = mine.get(hit.hit_id)
-            if own is not None and own["submitted_at"] is not None:
+            if (own is not None and own["submitted_at"] is not None) or hit.written_by(annotator_id):
                 continue
             if taken.get(hit.hit_id, 0) >= batch.assignments:
                 if submitted_by_others.get(hit.hit_id, 0) < batch.assignments:
@@ -175,6 +176,8 @@ def _submit_work(
             )
         if row["submitted_at"] is not None:
             return Outcome.DUPLICATE
+        if batch.hit(hit_id).written_by(annotator_id):
+            raise AssignmentError(409, f"You wrote one of the requests of HIT {hit_id}, so it cannot take your answer.")
         if max_hits:
             done = con.execute(
                 "SELECT count(*) FROM assignments WHERE annotator_id = ? AND submitted_at IS NOT NULL", [annotator_id]

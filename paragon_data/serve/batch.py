@@ -1,6 +1,8 @@
 """A batch folder as ``serve`` reads it: the manifest, the HIT rows of ``input.csv`` and the images.
 
-The folder layout and field names are fixed by ``docs/collection.md``. Everything is checked on
+The folder layout and field names are fixed by ``docs/collection.md`` (write batches) and the
+verification contract (verify batches, ``kind: "verify"``: one before image and one instruction
+per unit, and the authors of each HIT's instructions, who are never given it). Everything is checked on
 load, so the server never starts on a batch whose HITs name a missing image or whose input rows
 do not match the manifest.
 """
@@ -26,15 +28,24 @@ class BatchError(ValueError):
     """The batch folder is missing a file or its files disagree."""
 
 
+KINDS = ("write", "verify")
+
+
 @dataclass(frozen=True)
 class Unit:
-    """One image pair of a HIT: ``before``/``after`` are file names inside ``BATCH_DIR/images``."""
+    """One unit of a HIT: ``before``/``after`` are file names inside ``BATCH_DIR/images``.
+
+    A write unit is an image pair; a verify unit has no ``after`` ("") but the ``text`` to follow
+    and the native ``image_size`` (width, height) its click is given in.
+    """
 
     position: int
     task_id: str
     gold: bool
     before: str
-    after: str
+    after: str = ""
+    text: str = ""
+    image_size: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -43,12 +54,18 @@ class Hit:
     index: int  # 1-based, in manifest order
     units: tuple[Unit, ...]
     inputs: dict[str, str]  # the input.csv row, by column
+    authors: frozenset[str] = frozenset()  # casefolded worker ids who wrote a unit's text (verify batches)
+
+    def written_by(self, annotator_id: str) -> bool:
+        """Whether ``annotator_id`` wrote one of this HIT's instructions (never give it to them)."""
+        return annotator_id.casefold() in self.authors
 
 
 @dataclass(frozen=True)
 class Batch:
     folder: Path
     batch_id: str
+    kind: str  # "write" | "verify"
     created_at: datetime  # UTC
     assignments: int  # A: distinct annotators per HIT
     pairs_per_hit: int  # K
@@ -122,6 +139,9 @@ def load_batch(folder: Path) -> Batch:
             raise BatchError(f"{manifest_path}: settings.{name}={value!r}: expected a number")
         return kind(value)
 
+    kind = str(manifest.get("kind", "write"))
+    if kind not in KINDS:
+        raise BatchError(f"{manifest_path}: kind {kind!r}, expected one of {', '.join(KINDS)}")
     assignments = number("assignments", int)
     pairs_per_hit = number("pairs_per_hit", int)
     reward_usd = number("reward_usd", float, 0.0)
@@ -148,21 +168,7 @@ def load_batch(folder: Path) -> Batch:
         if hit_id in seen:
             raise BatchError(f"{manifest_path}: hit_id {hit_id} appears twice")
         seen.add(hit_id)
-        units = []
-        for unit in sorted(entry.get("units") or [], key=lambda u: int(u.get("position", 0))):
-            before, after = image_file_name(unit["before"]), image_file_name(unit["after"])
-            for name in (before, after):
-                if not (images / name).is_file():
-                    raise BatchError(f"{hit_id}: image {name} is missing from {images}")
-            units.append(
-                Unit(
-                    position=int(unit["position"]),
-                    task_id=str(unit["task_id"]),
-                    gold=bool(unit.get("gold", False)),
-                    before=before,
-                    after=after,
-                )
-            )
+        units = [_unit(unit, kind, hit_id, images) for unit in sorted(entry.get("units") or [], key=_position)]
         if not units or [u.position for u in units] != list(range(1, len(units) + 1)) or len(units) > pairs_per_hit:
             raise BatchError(f"{hit_id}: units must have positions 1..n with 1 <= n <= pairs_per_hit={pairs_per_hit}")
         if hit_id not in rows:
@@ -171,12 +177,16 @@ def load_batch(folder: Path) -> Batch:
         for unit in units:
             if row.get(f"task_id_{unit.position}", unit.task_id) != unit.task_id:
                 raise BatchError(f"{input_path}: {hit_id} task_id_{unit.position} differs from batch.json")
-        hits.append(Hit(hit_id=hit_id, index=index, units=tuple(units), inputs=row))
+        authors = frozenset(
+            str(u["author_worker_id"]).casefold() for u in entry.get("units") or [] if u.get("author_worker_id")
+        )
+        hits.append(Hit(hit_id=hit_id, index=index, units=tuple(units), inputs=row, authors=authors))
     if not hits:
         raise BatchError(f"{manifest_path}: the batch has no HITs")
     return Batch(
         folder=folder,
         batch_id=batch_id,
+        kind=kind,
         created_at=parse_time(manifest.get("created_at")),
         assignments=assignments,
         pairs_per_hit=pairs_per_hit,
@@ -185,4 +195,34 @@ def load_batch(folder: Path) -> Batch:
         manifest=manifest,
         input_columns=columns,
         hits=tuple(hits),
+    )
+
+
+def _position(unit: dict) -> int:
+    return int(unit.get("position", 0))
+
+
+def _unit(unit: dict, kind: str, hit_id: str, images: Path) -> Unit:
+    """One manifest unit, its images checked on disk."""
+    phases = ("before",) if kind == "verify" else ("before", "after")
+    names = {phase: image_file_name(unit[phase]) for phase in phases}
+    for name in names.values():
+        if not (images / name).is_file():
+            raise BatchError(f"{hit_id}: image {name} is missing from {images}")
+    size = None
+    if kind == "verify":
+        width, height = (unit.get("image_size") or (0, 0))[:2]
+        if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
+            raise BatchError(f"{hit_id}: unit {unit.get('position')} has no image_size [width, height]")
+        if not isinstance(unit.get("text"), str):
+            raise BatchError(f"{hit_id}: unit {unit.get('position')} has no text to follow")
+        size = (width, height)
+    return Unit(
+        position=int(unit["position"]),
+        task_id=str(unit["task_id"]),
+        gold=bool(unit.get("gold", False)),
+        before=names["before"],
+        after=names.get("after", ""),
+        text=str(unit.get("text", "")),
+        image_size=size,
     )

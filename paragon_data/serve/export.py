@@ -5,7 +5,8 @@ ingest path reads MTurk and self-hosted collection alike: ``HITId`` = the hit_id
 ``RequesterAnnotation`` = ``paragon:serve:<batch_id>``, ``WorkerId`` = the annotator id (the
 Prolific PID, or ``ANN0001``... for link annotators), ``AssignmentId`` unique per
 (annotator, HIT), times in Java's Date format (UTC), ``Input.*`` from ``input.csv`` and the answer
-fields in ``Answer.taskAnswers`` as crowd-form's JSON list.
+fields in ``Answer.taskAnswers`` as crowd-form's JSON list (a verify batch's fields are the
+verification contract's: ``click_x_k``, ``click_y_k``, ``verdict_k``, ``reason_k``, ``seconds_k``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,10 @@ from paragon_data.serve.batch import Batch, Hit
 from paragon_data.serve.store import Store
 
 RESULTS_NAME = "results.csv"
+ANSWER_FIELDS = {
+    "write": ("task_id", "instruction", "seconds", "pasted"),
+    "verify": ("click_x", "click_y", "verdict", "reason", "seconds"),  # paragon_data.verify_hits.ANSWER_FIELDS
+}
 ANNOTATION_PREFIX = "paragon:serve:"
 
 
@@ -31,11 +36,11 @@ def _time(seconds: float) -> str:
     return mt.java_date(datetime.fromtimestamp(seconds, tz=timezone.utc))
 
 
-def task_answers(hit: Hit, answers: dict[str, str]) -> str:
+def task_answers(hit: Hit, answers: dict[str, str], kind: str = "write") -> str:
     """crowd-form's ``Answer.taskAnswers``: a JSON list of one object, fields in the contract's order."""
     ordered = {"batch_id": answers["batch_id"], "hit_id": answers["hit_id"]}
     for unit in hit.units:
-        for field in ("task_id", "instruction", "seconds", "pasted"):
+        for field in ANSWER_FIELDS[kind]:
             name = f"{field}_{unit.position}"
             ordered[name] = answers.get(name, "")
     return json.dumps([ordered], ensure_ascii=False)
@@ -73,7 +78,7 @@ def result_rows(batch: Batch, store: Store) -> Iterator[dict[str, str]]:
                 "AcceptTime": _time(row["accepted_at"]),
                 "SubmitTime": _time(row["submitted_at"]),
                 "WorkTimeInSeconds": str(max(0, round(row["submitted_at"] - row["accepted_at"]))),
-                "Answer.taskAnswers": task_answers(hit, answers),
+                "Answer.taskAnswers": task_answers(hit, answers, batch.kind),
             }
         )
         for column in batch.input_columns:
