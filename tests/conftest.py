@@ -78,8 +78,8 @@ def ray_cluster():
 @pytest.fixture(scope="session")
 def collected_workspace(hits_source_workspace: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``hits_source_workspace`` with one write batch collected by the simulated crowd, ingested and
-    QC'd: collected instructions for verify batches (tests/paragon_data/verify_workspace.py); copy
+    QC'd: collected instructions for verify batches (tests/paragon_data/verify_helpers.py); copy
     it before changing it."""
-    from tests.paragon_data.verify_workspace import collect
+    from tests.paragon_data.verify_helpers import collect
 
     return collect(hits_source_workspace, tmp_path_factory.mktemp("collected"))

@@ -8,7 +8,6 @@ import json
 import re
 import xml.etree.ElementTree as ET
 from datetime import datetime
-from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +21,7 @@ from paragon_data.hits import HitsError
 from paragon_data.mturk_format import EXTERNAL_SUBMIT_URL
 from paragon_data.workspace import Workspace, open_workspace
 
-from .verify_workspace import copy_workspace
+from .verify_helpers import copy_workspace, parse_page
 
 NOW = datetime(2026, 5, 1, 12, 0, 0)
 HITS = HitsConfig()
@@ -177,44 +176,6 @@ def _input_rows(folder: Path) -> tuple[list[str], list[dict[str, str]]]:
         return list(reader.fieldnames or []), list(reader)
 
 
-class _Page(HTMLParser):
-    """The inputs, images and text of a page."""
-
-    def __init__(self) -> None:
-        super().__init__(convert_charrefs=True)
-        self.inputs: list[dict] = []
-        self.images: list[str] = []
-        self.scripts = 0
-        self.requests: list[str] = []
-        self._in_request = False
-
-    def handle_starttag(self, tag: str, attrs: list) -> None:
-        attrs = dict(attrs)
-        if tag == "input":
-            self.inputs.append(attrs)
-        elif tag == "img":
-            self.images.append(attrs["src"])
-        elif tag == "script":
-            self.scripts += 1
-        elif tag == "p" and attrs.get("class") == "pg-request":
-            self._in_request = True
-            self.requests.append("")
-
-    def handle_endtag(self, tag: str) -> None:
-        if tag == "p":
-            self._in_request = False
-
-    def handle_data(self, data: str) -> None:
-        if self._in_request:
-            self.requests[-1] += data
-
-
-def _parse(html: str) -> _Page:
-    page = _Page()
-    page.feed(html)
-    return page
-
-
 def test_layout_placeholders_equal_input_headers_and_the_form_has_the_contracts_fields(made) -> None:
     _, summary = made
     layout = (summary.folder / "layout.html").read_text(encoding="utf-8")
@@ -222,7 +183,7 @@ def test_layout_placeholders_equal_input_headers_and_the_form_has_the_contracts_
     assert sorted(set(re.findall(r"\$\{([A-Za-z0-9_]+)\}", layout))) == sorted(columns)
     assert columns[:3] == ["batch_id", "hit_id", "author_hashes"] and len(rows) == summary.n_hits
     assert "<crowd-form>" in layout and "crowd-html-elements.js" in layout
-    names = {i.get("name") for i in _parse(layout).inputs}
+    names = {i.get("name") for i in parse_page(layout).inputs}
     for k in range(1, 6):
         assert {f"click_x_{k}", f"click_y_{k}", f"verdict_{k}", f"reason_{k}", f"seconds_{k}"} <= names
     assert {"batch_id", "hit_id"} <= names
@@ -235,7 +196,7 @@ def test_question_xml_is_an_htmlquestion_posting_to_external_submit(made) -> Non
     for hit, name in zip(manifest["hits"], manifest["files"]["questions"]):
         root = ET.fromstring((summary.folder / name).read_text(encoding="utf-8"))
         html = root.find("{*}HTMLContent").text
-        page = _parse(html)
+        page = parse_page(html)
         assert f'action="{EXTERNAL_SUBMIT_URL}"' in html and "workerId" in html and "crypto.subtle" in html
         assert {"assignmentId", "batch_id", "hit_id", "verdict_1"} <= {i.get("name") for i in page.inputs}
         assert page.requests == [u["text"] for u in hit["units"]]
@@ -245,7 +206,7 @@ def test_question_xml_is_an_htmlquestion_posting_to_external_submit(made) -> Non
 def test_preview_shows_the_first_hit_offline(made) -> None:
     _, summary = made
     hit = _manifest(summary)["hits"][0]
-    page = _parse((summary.folder / "preview.html").read_text(encoding="utf-8"))
+    page = parse_page((summary.folder / "preview.html").read_text(encoding="utf-8"))
     assert page.images == [u["before"] for u in hit["units"]]
     assert all((summary.folder / src).is_file() for src in page.images)
     assert page.requests == [u["text"] for u in hit["units"]]
@@ -257,11 +218,11 @@ HOSTILE = "=HYPERLINK(\"x\") <script>alert(1)</script> ${hit_id} & 'quote' {curl
 def test_layout_text_is_inert_for_html_mturk_substitution_and_spreadsheets() -> None:
     text = V.layout_text(HOSTILE)
     assert not re.search(r"[<>\"'${}`]", text) and not text.startswith(("=", "+", "-", "@"))
-    page = _parse(f'<p class="pg-request">{text}</p>')
+    page = parse_page(f'<p class="pg-request">{text}</p>')
     assert page.requests == [HOSTILE]  # the browser shows exactly what was written
     assert V.layout_text("put the mug left") == "put the mug left"
     tabbed = "-1 \t+tab"
-    assert _parse(f'<p class="pg-request">{V.layout_text(tabbed)}</p>').requests == [tabbed]
+    assert parse_page(f'<p class="pg-request">{V.layout_text(tabbed)}</p>').requests == [tabbed]
 
 
 def test_worker_text_is_escaped_in_every_page_and_inert_in_input_csv(fresh: Workspace, tmp_path: Path) -> None:
@@ -282,11 +243,11 @@ def test_worker_text_is_escaped_in_every_page_and_inert_in_input_csv(fresh: Work
     filled = re.sub(
         r"\$\{([A-Za-z0-9_]+)\}", lambda m: next(r for r in rows if r["hit_id"] == hit["hit_id"])[m[1]], layout
     )
-    assert _parse(filled).requests[unit["position"] - 1] == HOSTILE  # MTurk's substitution, then the browser
+    assert parse_page(filled).requests[unit["position"] - 1] == HOSTILE  # MTurk's substitution, then the browser
     question = (summary.folder / f"question-{hit['hit_id']}.xml").read_text(encoding="utf-8")
     html = ET.fromstring(question).find("{*}HTMLContent").text
-    assert "<script>alert(1)</script>" not in html and _parse(html).requests[unit["position"] - 1] == HOSTILE
-    assert _parse(html).scripts == 2  # the page's own scripts only
+    assert "<script>alert(1)</script>" not in html and parse_page(html).requests[unit["position"] - 1] == HOSTILE
+    assert parse_page(html).scripts == 2  # the page's own scripts only
 
 
 def test_from_batch_restricts_the_instructions(fresh: Workspace, tmp_path: Path) -> None:

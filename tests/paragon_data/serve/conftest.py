@@ -1,6 +1,6 @@
 """Fixtures of the collection-server tests: hand-made batch folders (fast, following
-docs/collection.md) for unit tests, a real ``make-hits`` batch for the end-to-end ones, and a
-real server process on a free loopback port."""
+docs/collection.md) for unit tests, a real ``make-hits`` batch for the end-to-end ones, a
+real server process on a free loopback port, and a real browser (tests/browser.py)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,8 @@ from typing import Callable, Iterator
 
 import httpx
 import pytest
+
+from tests.browser import launch
 
 TINY_JPEG = b"\xff\xd8\xff\xe0 not a real picture \xff\xd9"  # the server only serves bytes
 
@@ -245,3 +247,31 @@ def serve_process() -> Iterator[Callable[..., Server]]:
     yield start
     for server in started:
         stop_server(server)
+
+
+# --- a real browser ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """One headless chromium per module (Debian's, never a downloaded browser)."""
+    os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as playwright:
+        chromium = launch(playwright)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture
+def page(browser):
+    """A fresh page; ``page.problems`` collects console and page errors."""
+    context = browser.new_context()
+    page = context.new_page()
+    page.set_default_timeout(10_000)
+    problems: list[str] = []
+    page.on("console", lambda message: problems.append(message.text) if message.type == "error" else None)
+    page.on("pageerror", lambda error: problems.append(str(error)))
+    page.problems = problems
+    yield page
+    context.close()

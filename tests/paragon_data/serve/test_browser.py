@@ -5,7 +5,6 @@ and the answer shows up in results.csv; a bad token is refused."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import httpx
@@ -14,32 +13,9 @@ from typer.testing import CliRunner
 
 from paragon_data import mturk_format as mt
 from paragon_data.cli import app as cli
-from tests.browser import launch, needs_chromium
+from tests.browser import needs_chromium
 
 pytestmark = [pytest.mark.slow, needs_chromium]
-
-
-@pytest.fixture(scope="module")
-def browser():
-    os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as playwright:
-        chromium = launch(playwright)
-        yield chromium
-        chromium.close()
-
-
-@pytest.fixture
-def page(browser):
-    context = browser.new_context()
-    page = context.new_page()
-    page.set_default_timeout(10_000)
-    problems: list[str] = []
-    page.on("console", lambda message: problems.append(message.text) if message.type == "error" else None)
-    page.on("pageerror", lambda error: problems.append(str(error)))
-    page.problems = problems
-    yield page
-    context.close()
 
 
 def test_an_annotator_fills_and_submits_a_hit_in_chromium(real_batch_copy: Path, serve_process, page) -> None:
