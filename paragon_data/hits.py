@@ -20,7 +20,8 @@ A batch is a folder (``docs/collection.md`` fixes its contents) plus rows in ``h
    folder nor rows.
 
 Templates for other callers (``serve``): ``template_environment``, ``render_form_page`` and the
-macros of ``hits/pairs.html.j2``.
+macros of ``hits/pairs.html.j2``. The steps every batch kind shares (``verify_hits`` uses them):
+``pay_estimate``, ``new_batch_folder``, ``staged``, ``write_manifest`` and ``publish``.
 """
 
 from __future__ import annotations
@@ -907,14 +908,24 @@ __all__ = [
     "category_tag",
     "choose_tasks",
     "cost_estimate",
+    "folder_reference",
     "hit_by_id",
+    "image_url",
     "input_columns",
+    "input_csv_text",
     "load_manifest",
+    "new_batch_folder",
     "outline_target",
+    "pay_estimate",
+    "publish",
     "render_form_page",
     "render_layout",
     "render_preview",
     "safe_name",
+    "staged",
     "template_environment",
     "uncollected_tasks",
+    "utc_now",
+    "workspace_reference",
+    "write_manifest",
 ]

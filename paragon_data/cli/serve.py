@@ -106,8 +106,9 @@ def serve(
         links = prepare_links(collector.store, batch_dir, links_base, config.annotators, bool(completion_url))
     batch = collector.batch
     console.print(
-        f"batch {batch.batch_id}: {len(batch.hits)} HITs x {batch.assignments} assignments, "
-        f"{batch.pairs_per_hit} pairs per HIT; answers go to {collector.store.path}",
+        f"{'verify ' if batch.kind == 'verify' else ''}batch {batch.batch_id}: {len(batch.hits)} HITs x "
+        f"{batch.assignments} assignments, {batch.pairs_per_hit} {'units' if batch.kind == 'verify' else 'pairs'} "
+        f"per HIT; answers go to {collector.store.path}",
         highlight=False,
         soft_wrap=True,
     )

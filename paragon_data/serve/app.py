@@ -387,6 +387,7 @@ class Collector:
             progress=progress,
             assignments=self.batch.assignments,
             recent=recent,
+            answer_label="answer" if self.batch.kind == "verify" else "instruction",
             download=f"/admin/results.csv?{urlencode({'token': request.query_params.get('token', '')})}",
             completion_code=self.completion_code,
             prolific=bool(self.settings.completion_url),

@@ -130,7 +130,7 @@ def test_a_submission_is_checked_stored_and_exported_in_the_contracts_fields(bat
     )
     assert fields["verdict_5"] == "several_fit" and fields["seconds_5"] == "4.5"
     admin = http.get(f"/admin?token={links.admin_token}")
-    assert "placed at (12.5, 7)" in admin.text and "&lt;b&gt;which" in admin.text
+    assert "<th>answer</th>" in admin.text and "placed at (12.5, 7)" in admin.text and "&lt;b&gt;which" in admin.text
 
 
 def _load(batch_dir: Path):
