@@ -254,7 +254,7 @@ class Persona:
     approvals: tuple[tuple[int, int], tuple[int, int], tuple[int, int]]  # (approved, total): lifetime, 30 d, 7 d
 
 
-def _history(rng: np.random.Generator, good: bool) -> tuple[tuple[int, int], tuple[int, int], tuple[int, int]]:
+def approval_history(rng: np.random.Generator, good: bool) -> tuple[tuple[int, int], tuple[int, int], tuple[int, int]]:
     """Approval counts with this requester: lifetime, last 30 days, last 7 days (many are new: 0/0)."""
     if rng.random() < 0.3:
         return (0, 0), (0, 0), (0, 0)
@@ -268,13 +268,20 @@ def _history(rng: np.random.Generator, good: bool) -> tuple[tuple[int, int], tup
     return (approved, total), (a30, t30), (a7, t7)
 
 
+def deal_bad_kinds(config: CrowdConfig, bad_kinds: Sequence[str], stream: int) -> dict[int, str]:
+    """Which workers of the pool are bad, and of which kind: a share ``bad_fraction`` of the pool
+    (rounded half up), drawn from the generator (seed, ``stream``), the kinds dealt in turn in a
+    drawn order so that each appears once there are as many bad workers as kinds."""
+    n_bad = int(config.bad_fraction * config.workers + 0.5)  # half up
+    pool_rng = np.random.default_rng([config.seed, stream])
+    bad_indices = [int(i) for i in pool_rng.permutation(config.workers)[:n_bad]]
+    kinds_order = [bad_kinds[int(i)] for i in pool_rng.permutation(len(bad_kinds))]
+    return {index: kinds_order[j % len(bad_kinds)] for j, index in enumerate(sorted(bad_indices))}
+
+
 def make_personas(config: CrowdConfig) -> list[Persona]:
     """The worker pool of ``config``: the same crowd settings give the same workers in every batch."""
-    n_bad = int(config.bad_fraction * config.workers + 0.5)  # half up
-    pool_rng = np.random.default_rng([config.seed, 0])
-    bad_indices = [int(i) for i in pool_rng.permutation(config.workers)[:n_bad]]
-    kinds_order = [BAD_KINDS[int(i)] for i in pool_rng.permutation(len(BAD_KINDS))]
-    kinds = {index: kinds_order[j % len(BAD_KINDS)] for j, index in enumerate(sorted(bad_indices))}
+    kinds = deal_bad_kinds(config, BAD_KINDS, stream=0)
     personas = []
     for index in range(config.workers):
         rng = np.random.default_rng([config.seed, 1, index])
@@ -303,7 +310,7 @@ def make_personas(config: CrowdConfig) -> list[Persona]:
                 seconds_per_pair=speed,
                 productivity=float(rng.lognormal(0.0, 0.8)),
                 arrival_minutes=float(rng.exponential(45.0)),
-                approvals=_history(rng, good),
+                approvals=approval_history(rng, good),
             )
         )
     return personas
@@ -611,7 +618,8 @@ class SimulationSummary:
     assignments_by_kind: dict[str, int] = field(default_factory=dict)
 
 
-def _read_inputs(batch_dir: Path, columns: Sequence[str]) -> dict[str, dict[str, str]]:
+def read_inputs(batch_dir: Path, columns: Sequence[str]) -> dict[str, dict[str, str]]:
+    """The batch's ``input.csv`` rows by hit_id (CrowdError when its header is not ``columns``)."""
     with open(batch_dir / INPUT_NAME, newline="", encoding="utf-8") as handle:
         reader = csv.DictReader(handle)
         if list(reader.fieldnames or []) != list(columns):
@@ -619,8 +627,71 @@ def _read_inputs(batch_dir: Path, columns: Sequence[str]) -> dict[str, dict[str,
         return {row["hit_id"]: row for row in reader}
 
 
-def _created_at(manifest: Mapping[str, Any]) -> datetime:
+def created_at(manifest: Mapping[str, Any]) -> datetime:
+    """When the batch was made (batch.json ``created_at``), in UTC."""
     return datetime.fromisoformat(manifest["created_at"].replace("Z", "+00:00")).astimezone(timezone.utc)
+
+
+def fixed_fields(manifest: Mapping[str, Any]) -> dict[str, Any]:
+    """The results columns every assignment of the batch shares (its HIT type, reward, times)."""
+    settings = manifest["settings"]
+    created = created_at(manifest)
+    batch_id = manifest["batch_id"]
+    return {
+        "HITTypeId": mturk_like_id("hittype", batch_id),
+        "Title": settings["title"],
+        "Description": settings["description"],
+        "Keywords": settings["keywords"],
+        "Reward": format_reward(float(settings["reward_usd"])),
+        "CreationTime": java_date(created),
+        "MaxAssignments": int(settings["assignments"]),
+        "RequesterAnnotation": SIMULATED_ANNOTATION + batch_id,
+        "AssignmentDurationInSeconds": int(settings["assignment_duration_seconds"]),
+        "AutoApprovalDelayInSeconds": int(settings["auto_approval_delay_seconds"]),
+        "Expiration": java_date(created + timedelta(seconds=int(settings["lifetime_seconds"]))),
+        "NumberOfSimilarHITs": "",
+        "LifetimeInSeconds": "",
+        "AssignmentStatus": "Submitted",
+    }
+
+
+def assignment_row(
+    fixed: Mapping[str, Any],
+    hit_id: str,
+    assignment_id: str,
+    worker_id: str,
+    approvals: tuple[tuple[int, int], tuple[int, int], tuple[int, int]],
+    accept: datetime,
+    work: int,
+    answers: Mapping[str, str],
+    inputs: Mapping[str, str],
+) -> dict[str, Any]:
+    """One results row: the shared columns, this assignment's worker and times, its answers as
+    crowd-form's ``Answer.taskAnswers`` JSON list, and the HIT's ``Input.*`` values."""
+    submit = accept + timedelta(seconds=work)
+    auto_delay = int(fixed["AutoApprovalDelayInSeconds"])
+    lifetime, last30, last7 = approvals
+    row = {
+        **fixed,
+        "HITId": hit_id,
+        "AssignmentId": assignment_id,
+        "WorkerId": worker_id,
+        "AcceptTime": java_date(accept),
+        "SubmitTime": java_date(submit),
+        "AutoApprovalTime": java_date(submit + timedelta(seconds=auto_delay)),
+        "ApprovalTime": "",
+        "RejectionTime": "",
+        "RequesterFeedback": "",
+        "WorkTimeInSeconds": work,
+        "LifetimeApprovalRate": format_rate(*lifetime),
+        "Last30DaysApprovalRate": format_rate(*last30),
+        "Last7DaysApprovalRate": format_rate(*last7),
+        f"Answer.{TASK_ANSWERS}": json.dumps([dict(answers)], ensure_ascii=False, separators=(",", ":")),
+        "Approve": "",
+        "Reject": "",
+    }
+    row.update({f"Input.{c}": v for c, v in inputs.items()})
+    return row
 
 
 def check_overwrite(path: Path, force: bool) -> None:
@@ -653,6 +724,10 @@ def simulate_batch(
     """
     batch_dir = Path(batch_dir)
     manifest = load_manifest(batch_dir)
+    if manifest.get("kind", "write") != "write":
+        raise CrowdError(
+            f"{batch_dir} is a {manifest['kind']} batch: simulate it with crowd_verify.simulate_verify_batch"
+        )
     settings = manifest["settings"]
     assignments = int(settings["assignments"])
     if config.workers < assignments:
@@ -662,7 +737,7 @@ def simulate_batch(
     results_path = batch_dir / RESULTS_NAME
     check_overwrite(results_path, force)
     columns = manifest["input_columns"]
-    inputs = _read_inputs(batch_dir, columns)
+    inputs = read_inputs(batch_dir, columns)
     task_ids = [u["task_id"] for h in manifest["hits"] for u in h["units"]]
     scenes = load_task_scenes(ws, task_ids)
     personas = make_personas(config)
@@ -670,28 +745,12 @@ def simulate_batch(
     weights = weights / weights.sum()
     batch_id = manifest["batch_id"]
     batch_no = _batch_number(batch_id)
-    created = _created_at(manifest)
+    created = created_at(manifest)
     example = manifest["example"]["text"]
     min_chars = int(settings["min_answer_chars"])
     max_chars = int(settings["max_answer_chars"])
     duration = int(settings["assignment_duration_seconds"])
-    auto_delay = int(settings["auto_approval_delay_seconds"])
-    fixed = {
-        "HITTypeId": mturk_like_id("hittype", batch_id),
-        "Title": settings["title"],
-        "Description": settings["description"],
-        "Keywords": settings["keywords"],
-        "Reward": format_reward(float(settings["reward_usd"])),
-        "CreationTime": java_date(created),
-        "MaxAssignments": assignments,
-        "RequesterAnnotation": SIMULATED_ANNOTATION + batch_id,
-        "AssignmentDurationInSeconds": duration,
-        "AutoApprovalDelayInSeconds": auto_delay,
-        "Expiration": java_date(created + timedelta(seconds=int(settings["lifetime_seconds"]))),
-        "NumberOfSimilarHITs": "",
-        "LifetimeInSeconds": "",
-        "AssignmentStatus": "Submitted",
-    }
+    fixed = fixed_fields(manifest)
     clocks = {p.index: created + timedelta(minutes=p.arrival_minutes) for p in personas}
     done_by: dict[int, int] = {}
     sticky: dict[int, dict[str, str]] = {}
@@ -734,31 +793,16 @@ def simulate_batch(
             work = int(min(duration - 1, math.ceil(seconds_total + overhead)))
             accept = max(clocks[worker], created) + timedelta(seconds=float(rng.exponential(40.0)) + 1.0)
             accept = accept.replace(microsecond=0)
-            submit = accept + timedelta(seconds=work)
-            clocks[worker] = submit
+            clocks[worker] = accept + timedelta(seconds=work)
             done_by[worker] = done_by.get(worker, 0) + 1
-            lifetime, last30, last7 = persona.approvals
-            row = {
-                **fixed,
-                "HITId": hit["hit_id"],
-                "AssignmentId": mturk_like_id("assignment", config.seed, batch_id, hit["hit_id"], slot),
-                "WorkerId": persona.worker_id,
-                "AcceptTime": java_date(accept),
-                "SubmitTime": java_date(submit),
-                "AutoApprovalTime": java_date(submit + timedelta(seconds=auto_delay)),
-                "ApprovalTime": "",
-                "RejectionTime": "",
-                "RequesterFeedback": "",
-                "WorkTimeInSeconds": work,
-                "LifetimeApprovalRate": format_rate(*lifetime),
-                "Last30DaysApprovalRate": format_rate(*last30),
-                "Last7DaysApprovalRate": format_rate(*last7),
-                f"Answer.{TASK_ANSWERS}": json.dumps([answers], ensure_ascii=False, separators=(",", ":")),
-                "Approve": "",
-                "Reject": "",
-            }
-            row.update({f"Input.{c}": inputs[hit["hit_id"]][c] for c in columns})
-            rows.append(row)
+            assignment_id = mturk_like_id("assignment", config.seed, batch_id, hit["hit_id"], slot)
+            hit_inputs = {c: inputs[hit["hit_id"]][c] for c in columns}
+            worker_id, approvals = persona.worker_id, persona.approvals
+            rows.append(
+                assignment_row(
+                    fixed, hit["hit_id"], assignment_id, worker_id, approvals, accept, work, answers, hit_inputs
+                )
+            )
         if on_hit:
             on_hit(number, total)
     write_results_csv(results_path, rows, columns)
@@ -770,7 +814,7 @@ def simulate_batch(
         kind = personas[worker].kind
         by_kind[kind] = by_kind.get(kind, 0) + count
     workers_path = batch_dir / WORKERS_NAME
-    _write_workers_file(workers_path, manifest, config, personas, done_by, kinds)
+    write_workers_file(workers_path, manifest, config, personas, done_by, kinds, BAD_KINDS)
     return SimulationSummary(
         batch_id=batch_id,
         results=results_path,
@@ -782,14 +826,19 @@ def simulate_batch(
     )
 
 
-def _write_workers_file(
+def write_workers_file(
     path: Path,
     manifest: Mapping[str, Any],
     config: CrowdConfig,
-    personas: Sequence[Persona],
+    personas: Sequence[Any],
     done_by: Mapping[int, int],
     kinds: Mapping[str, int],
+    bad_kinds: Sequence[str],
+    extra: Mapping[str, Any] | None = None,
 ) -> None:
+    """``simulated_workers.json``: every persona (a dataclass with ``worker_id``, ``index``,
+    ``kind`` and ``approvals``) with its assignments in the batch, the crowd settings and kinds;
+    ``extra`` adds top-level keys."""
     workers = {}
     for p in personas:
         entry = {k: v for k, v in asdict(p).items() if k not in ("worker_id", "approvals")}
@@ -803,7 +852,8 @@ def _write_workers_file(
         "paragon_version": __version__,
         "settings": asdict(config),
         "kinds": dict(sorted(kinds.items())),
-        "bad_kinds": list(BAD_KINDS),
+        "bad_kinds": list(bad_kinds),
+        **(extra or {}),
         "workers": workers,
     }
     atomic_write_text(path, json.dumps(document, indent=2) + "\n")

@@ -123,14 +123,19 @@ def simulate_workers(
 ) -> None:
     """Fill every assignment of a batch with a simulated crowd: results.csv (MTurk format), simulated_workers.json.
 
+    A verify batch (make-hits --kind verify) gets simulated verifiers: clicks near a place where
+    the instruction holds, "cannot follow" where its words cannot be followed, bad verifiers.
+
     \b
     Example: paragon-data simulate-workers ws/hits/b1a2b3c4d --workers 40 --seed 0
     """
     from paragon_data.crowd import simulate_batch
+    from paragon_data.crowd_verify import simulate_verify_batch
     from paragon_data.hits import batch_workspace, load_manifest
 
     with user_errors():
         manifest = load_manifest(batch_dir)
+    simulate = simulate_verify_batch if manifest.get("kind") == "verify" else simulate_batch
     ws = load_workspace(workspace if workspace is not None else batch_workspace(batch_dir, manifest))
     with user_errors():
         config = with_options(
@@ -143,7 +148,7 @@ def simulate_workers(
         columns = (TextColumn("simulating"), BarColumn(), MofNCompleteColumn(), TextColumn("HITs"), TimeElapsedColumn())
         with Progress(*columns, console=err_console, transient=True) as progress:
             bar = progress.add_task("hits", total=len(manifest["hits"]))
-            summary = simulate_batch(
+            summary = simulate(
                 batch_dir, ws, config, force=force, on_hit=lambda done, total: progress.update(bar, completed=done)
             )
     if as_json:

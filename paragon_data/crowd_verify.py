@@ -1,0 +1,656 @@
+"""Simulated verifiers: fill a verify batch (``make-hits --kind verify``) the way people would.
+
+A verifier sees a before image and another person's instruction, and clicks where the object
+should go, or answers "cannot follow" / "several places fit" (docs/hits.md, the verify
+contract). ``simulate_verify_batch`` reads the batch folder (``batch.json``, ``input.csv``) and
+the tasks' programs, scenes and cameras from the workspace, and writes
+
+* ``BATCH_DIR/results.csv`` in MTurk's batch-results format through ``crowd``'s writer (the same
+  columns, ids, times and ``paragon:simulated:<batch_id>`` annotation as a simulated write
+  batch), each assignment's answers in ``Answer.taskAnswers``: ``batch_id``, ``hit_id`` and per
+  unit k ``click_x_k``, ``click_y_k`` (pixels of the before image at its native ``image_size``,
+  origin top-left, one decimal; empty unless placed), ``verdict_k`` (``placed`` |
+  ``cannot_follow`` | ``several_fit``), ``reason_k`` (optional free text) and ``seconds_k``;
+* ``BATCH_DIR/simulated_workers.json``: every verifier with its kind (``good`` or one of
+  ``VERIFIER_BAD_KINDS``), ``"batch_kind": "verify"`` and ``"source": "simulated"``.
+
+**How a good verifier reads an instruction.** Only from what a person could know: the words
+against the scene in the image. ``read_instruction`` finds the sides and relations the text
+states (the one vocabulary, ``relations.RELATION_WORDS``, with its "right next to", "on top of"
+and "on its left" rules) and the scene's objects it names (kinds, synonyms and colours:
+``qc.kind_terms``, ``qc.colour_terms``; a typo of one letter in a word that is no English word is
+read as meant), each noun phrase with the colour and size words before it.
+``understood_program`` then rebuilds the task's program as the text tells it: a clause whose
+sides are stated is kept, one stated with the opposite side is flipped (the verifier follows the
+words, so the click lands wrong), one said only vaguely ("by the bowl") becomes "near", one the
+text leaves out is dropped (the click then satisfies the rest and the dropped clause only by
+chance), and each reference is every object its phrase can mean (an under-specified "the bowl"
+fits several bowls, a wrong colour another object). Which phrase belongs to which clause is
+taken as a reader would attach it, without parsing: the phrase that can mean the clause's
+reference, where there is one. The
+verifier places the object where that understood program holds, as the generator would
+(``tasks.feasible_placements``), preferring places where it plainly holds (chance in
+proportion to the margin), projects it with the scene's stored camera (``Camera.project``) and
+misses by a human pixel error: a Student-t (heavy tail) of a few percent of the image width.
+A text that names no object of the scene, not the moved one, or no place it can read is
+answered "cannot follow" (or, now and then, with a guess); words that fit several objects get
+"several places fit" at the verifier's own rate.
+
+The author's kind in the write batch's ``simulated_workers.json`` is deliberately *not* used:
+a verifier cannot know who wrote a text, and ``benchmarks/verify.py`` measures how well
+verification separates good writers' instructions from bad ones; a verifier told the answer
+would make that measurement circular. Bad writers' texts fail on their words alone (spam names
+nothing, off-topic remarks state no place, the pasted example names objects not in the scene,
+hasty texts drop the reference).
+
+**Bad verifiers**, a share ``bad_fraction`` of the pool dealt in turn like the write crowd's bad
+kinds (``crowd.deal_bad_kinds``): ``random_click`` (anywhere in the image, marked placed),
+``always_cannot_follow`` and ``centre_click`` (lazily near the image's centre), all fast.
+
+The pool is the write round's crowd: the same ``[crowd]`` settings give the same WorkerIds
+(``crowd.worker_id_for``), as on MTurk, where one pool takes both kinds of HIT. So authors are
+excluded as the contract says: a HIT is never given to a worker whose
+sha256(batch_id + ':' + worker_id) is in its ``author_hashes``. Everything is drawn from
+``numpy`` generators seeded by (seed, stream, ...): the same batch and seed give byte-identical
+files. Simulated answers are never human: ingest stores their source as ``simulated``.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+import re
+from dataclasses import dataclass
+from datetime import timedelta
+from pathlib import Path
+from typing import Any, Callable, Collection, Mapping, Sequence
+
+import numpy as np
+
+from paragon_data.camera import TABLE_TOP_Z, Camera
+from paragon_data.catalog import KINDS, PALETTE
+from paragon_data.config import CrowdConfig, GenerateConfig
+from paragon_data.crowd import (
+    RESULTS_NAME,
+    WORKERS_NAME,
+    CrowdError,
+    SimulationSummary,
+    approval_history,
+    assignment_row,
+    check_overwrite,
+    created_at,
+    deal_bad_kinds,
+    fixed_fields,
+    mturk_like_id,
+    read_inputs,
+    worker_id_for,
+    write_workers_file,
+)
+from paragon_data.hits import INPUT_NAME, load_manifest
+from paragon_data.instructions import ObjectWords
+from paragon_data.lexicon import dictionary_words
+from paragon_data.mturk_format import write_results_csv
+from paragon_data.programs import Clause, Program, program_margin
+from paragon_data.qc import colour_terms, kind_terms
+from paragon_data.relations import (
+    DIRECTIONS,
+    INVERTING_WORDS,
+    NOT_A_SIDE_AFTER,
+    NOT_A_SIDE_BEFORE,
+    OPPOSITE_ATOMS,
+    RELATION_ATOMS,
+    RELATION_WORDS,
+    Frame,
+    Layout,
+)
+from paragon_data.tasks import feasible_placements
+from paragon_data.workspace import Workspace
+
+__all__ = [
+    "VERDICTS",
+    "VERIFIER_BAD_KINDS",
+    "Mention",
+    "Reading",
+    "VerifyScene",
+    "Verifier",
+    "answer_unit",
+    "load_verify_scenes",
+    "make_verifiers",
+    "read_instruction",
+    "simulate_verify_batch",
+    "understood_program",
+]
+
+VERDICTS: tuple[str, ...] = ("placed", "cannot_follow", "several_fit")
+VERIFIER_BAD_KINDS: tuple[str, ...] = ("random_click", "always_cannot_follow", "centre_click")
+MEAN_SECONDS_PER_UNIT = 20.0  # a good verifier: read the sentence, find the objects, click
+# Streams of the seeded generators (crowd.py uses 0-3 for the write crowd).
+_KINDS_STREAM, _PERSONA_STREAM, _PICK_STREAM, _ANSWER_STREAM = 10, 11, 12, 13
+# Where a good verifier places the object: the generator's own sampler, with no minimum margin
+# (a person needs the words to hold, not to hold by a margin).
+_PLACEMENTS = GenerateConfig(placement_candidates=768, placement_margin=0.0)
+_DIRECTION_OF_ATOMS: dict[frozenset[str], str] = {frozenset(RELATION_ATOMS[r]): r for r in DIRECTIONS}
+_WORD = re.compile(r"[a-z]+")
+# "either of the mugs", "any of", "one of", "a mug": the writer says any of them will do, so a
+# verifier answers "several places fit" less often (by this factor).
+_FREE_CHOICE = re.compile(r"\b(either|any|one) of\b|^(\w+ )?an? |\b(of|to|near|by|beside) an? ")
+FREE_CHOICE_FACTOR = 0.3
+# Every word that names some kind of the catalog: one of them naming nothing in the scene is a
+# sign the text is about another picture ("the yellow box").
+_CATALOG_KIND_WORDS = frozenset(w for kind in KINDS for w in kind_terms(kind))
+# Every colour word of the palette, with the colour it names: a colour no object has is read too
+# ("the yellow bowl" where no bowl is yellow names no object).
+_COLOUR_WORDS = {t: c.name for c in PALETTE for t in colour_terms(c.name)}
+_MODIFIER_SPAN = 3  # words before a noun that may hold its colour and size ("the small red mug")
+_SIZE_WORDS = {"small": "small", "little": "small", "tiny": "small", "medium": "medium", "large": "large",
+               "big": "large", "huge": "large"}  # fmt: skip
+
+_REASONS: dict[str, tuple[str, ...]] = {
+    "no_object": ("which object?", "it doesn't say what to move", "I can't tell which object is meant", ""),
+    "no_place": ("it doesn't say where", "no location given", 'says "over there", but where?', ""),
+    "not_in_scene": ("there is no {kind} in the picture", "I don't see a {kind}", "no {kind} here", ""),
+    "already_there": ("it is already there", "nothing to move, it's already in place", ""),
+    "several": ("there are two {kind}s, either works", "more than one {kind}, could be any", "several fit", ""),
+    "bad": ("unclear", "", "", "n/a"),
+}
+
+
+# --- verifiers ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Verifier:
+    """One simulated verifier: who they are and how carefully they click."""
+
+    worker_id: str
+    index: int
+    kind: str  # "good" or one of VERIFIER_BAD_KINDS
+    click_error: float  # scale of the click error, a share of the image width
+    tail: float  # degrees of freedom of the error's Student-t: the smaller, the heavier the tail
+    patience: float  # probability of answering "cannot follow" (not guessing) when the text cannot be followed
+    several_rate: float  # probability of "several places fit" when the words fit several objects
+    reason_rate: float  # probability of typing a reason with a verdict other than placed
+    seconds_per_unit: float  # mean time on one unit
+    productivity: float  # relative share of HITs this verifier takes
+    arrival_minutes: float  # first arrival after the batch goes up
+    approvals: tuple[tuple[int, int], tuple[int, int], tuple[int, int]]  # (approved, total): lifetime, 30 d, 7 d
+
+
+def make_verifiers(config: CrowdConfig) -> list[Verifier]:
+    """The verifier pool of ``config``: the write crowd's WorkerIds, kinds dealt for verifying."""
+    kinds = deal_bad_kinds(config, VERIFIER_BAD_KINDS, stream=_KINDS_STREAM)
+    pool = []
+    for index in range(config.workers):
+        rng = np.random.default_rng([config.seed, _PERSONA_STREAM, index])
+        kind = kinds.get(index, "good")
+        pool.append(
+            Verifier(
+                worker_id=worker_id_for(config, index),
+                index=index,
+                kind=kind,
+                click_error=float(rng.uniform(0.008, 0.025)),
+                tail=float(rng.uniform(2.5, 5.0)),
+                patience=float(rng.uniform(0.75, 0.98)),
+                several_rate=float(rng.uniform(0.2, 0.6)),
+                reason_rate=float(rng.uniform(0.2, 0.8)),
+                seconds_per_unit=float(MEAN_SECONDS_PER_UNIT * rng.lognormal(0.0, 0.3)),
+                productivity=float(rng.lognormal(0.0, 0.8)),
+                arrival_minutes=float(rng.exponential(45.0)),
+                approvals=approval_history(rng, kind == "good"),
+            )
+        )
+    return pool
+
+
+def author_hash(batch_id: str, worker_id: str) -> str:
+    """The contract's author hash: sha256 of ``batch_id:worker_id``, hex."""
+    return hashlib.sha256(f"{batch_id}:{worker_id}".encode()).hexdigest()
+
+
+# --- scenes ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class VerifyScene:
+    """What a verifier is shown of one task, and what scoring it needs: the objects, the
+    program behind the move, the layout its relations are judged on and the stored camera."""
+
+    task_id: str
+    objects: tuple[ObjectWords, ...]
+    program: Program
+    layout: Layout
+    camera: Camera
+
+
+def load_verify_scenes(ws: Workspace, task_ids: Sequence[str]) -> dict[str, VerifyScene]:
+    """Scenes of ``task_ids`` from the workspace database (CrowdError if any is missing)."""
+    with ws.connect(read_only=True) as con:
+        tasks = con.execute(
+            "SELECT t.task_id, t.scene_id, t.program, s.camera, s.frame_right, s.frame_away, s.workspace_bounds "
+            "FROM tasks t JOIN scenes s USING (scene_id) WHERE t.task_id IN (SELECT unnest(?::VARCHAR[]))",
+            [list(task_ids)],
+        ).fetchall()
+        objects = con.execute(
+            "SELECT scene_id, catalog_id, kind, colour, size, x, y, footprint_radius FROM objects "
+            "WHERE scene_id IN (SELECT unnest(?::VARCHAR[])) ORDER BY scene_id, obj_index",
+            [sorted({row[1] for row in tasks})],
+        ).fetchall()
+    missing = sorted(set(task_ids) - {row[0] for row in tasks})
+    if missing:
+        raise CrowdError(
+            f"{len(missing)} task(s) of the batch are not in the workspace {ws.root} (e.g. {missing[0]}); "
+            "pass the workspace the batch was made from with -w"
+        )
+    by_scene: dict[str, list[tuple]] = {}
+    for row in objects:
+        by_scene.setdefault(row[0], []).append(row)
+    scenes = {}
+    for task_id, scene_id, program, camera, right, away, bounds in tasks:
+        rows = by_scene[scene_id]
+        layout = Layout(
+            centres=np.array([(r[5], r[6]) for r in rows], float),
+            radii=np.array([r[7] for r in rows], float),
+            frame=Frame(right=tuple(right), away=tuple(away)),
+            bounds=tuple(float(b) for b in bounds),
+        )
+        scenes[task_id] = VerifyScene(
+            task_id=task_id,
+            objects=tuple(ObjectWords(catalog_id=r[1], kind=r[2], colour=r[3], size=r[4]) for r in rows),
+            program=Program.from_json(program),
+            layout=layout,
+            camera=Camera.from_json(camera),
+        )
+    return scenes
+
+
+# --- reading an instruction --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Mention:
+    """One noun phrase of the text that names objects of the scene: the kinds its noun can be,
+    the colour and size words just before it ("the small red mug"), and the atoms stated in the
+    words that lead up to it from the phrase before ("... and just left of the bowl"; the last
+    phrase also takes the words after it: "so the bowl is on its left")."""
+
+    kinds: frozenset[str]
+    colours: frozenset[str]
+    sizes: frozenset[str]
+    atoms: frozenset[str] = frozenset()
+
+    def matches(self, obj: ObjectWords) -> bool:
+        """Whether the phrase can mean ``obj``."""
+        return (
+            obj.kind in self.kinds
+            and (not self.colours or obj.colour in self.colours)
+            and (not self.sizes or obj.size in self.sizes)
+        )
+
+
+@dataclass(frozen=True)
+class Reading:
+    """What a verifier takes from an instruction's words, against the scene shown with it.
+
+    Attributes:
+        atoms: the sides and relations the text states (``relations.ATOMS``).
+        mentions: its noun phrases that name objects of the scene, in order.
+        names_target: the text names the moved object (a phrase that can mean it or, when it
+            names no object at all, its colour: "the red one").
+        foreign: a kind word the text uses that names no object of the scene ("the yellow box").
+    """
+
+    atoms: frozenset[str]
+    mentions: tuple[Mention, ...]
+    names_target: bool
+    foreign: str | None
+
+
+def _one_edit(a: str, b: str) -> bool:
+    """Whether ``a`` and ``b`` differ by one substitution, insertion, deletion or swap."""
+    if abs(len(a) - len(b)) > 1 or a == b:
+        return False
+    if len(a) == len(b):
+        diff = [i for i, (x, y) in enumerate(zip(a, b)) if x != y]
+        return len(diff) == 1 or (len(diff) == 2 and diff[1] == diff[0] + 1 and a[diff[0]] == b[diff[1]])
+    short, long = (a, b) if len(a) < len(b) else (b, a)
+    return any(long[:i] + long[i + 1 :] == short for i in range(len(long)))
+
+
+def _as_meant(word: str, vocabulary: Collection[str]) -> str | None:
+    """``word`` itself when the vocabulary has it, else the one vocabulary word a one-letter typo
+    of it could be (words of 4+ letters that are no English word), else None."""
+    if word in vocabulary:
+        return word
+    if len(word) < 4 or word in dictionary_words():
+        return None
+    close = [v for v in vocabulary if len(v) >= 4 and _one_edit(word, v)]
+    return close[0] if len(close) == 1 else None
+
+
+def _atoms(words: Sequence[str]) -> frozenset[str]:
+    """The atoms the words state, with the vocabulary's rules: "right next to" and "on top of"
+    name no side; "on its left" is the reference's side, the opposite of the mover's."""
+    atoms: set[str] = set()
+    for i, raw in enumerate(words):
+        word = _as_meant(raw, RELATION_WORDS)
+        if word is None:
+            continue
+        after = words[i + 1] if i + 1 < len(words) else ""
+        before = words[i - 1] if i > 0 else ""
+        if after in NOT_A_SIDE_BEFORE.get(word, ()) or before in NOT_A_SIDE_AFTER.get(word, ()):
+            continue
+        stated = RELATION_WORDS[word]
+        if before in INVERTING_WORDS:
+            stated = tuple(OPPOSITE_ATOMS.get(a, a) for a in stated)
+        atoms.update(stated)
+    return frozenset(atoms)
+
+
+def _mentions(words: Sequence[str], objects: Sequence[ObjectWords]) -> list[Mention]:
+    """The noun phrases naming the scene's kinds: a run of kind words ("lego brick"), the colour
+    and size words among the ``_MODIFIER_SPAN`` words before it, the atoms leading up to it."""
+    kind_words = {kind: set(kind_terms(kind)) for kind in {o.kind for o in objects}}
+    vocabulary = {w for terms in kind_words.values() for w in terms}
+    meant = [_as_meant(w, vocabulary) for w in words]
+    spans = []
+    i = 0
+    while i < len(words):
+        end = i
+        while meant[i] is not None and end + 1 < len(words) and meant[end + 1] is not None:
+            end += 1
+        if meant[i] is not None:
+            spans.append((i, end))
+        i = end + 1
+    mentions = []
+    for n, (start, end) in enumerate(spans):
+        run = set(meant[start : end + 1])
+        kinds = {k for k, terms in kind_words.items() if run & terms}
+        whole = {k for k in kinds if set(k.split()) <= run}  # "the block" is the block, not the jenga block
+        kinds = whole or {k for k in kinds if all(w in kind_words[k] for w in run)} or kinds
+        before = words[max(0, start - _MODIFIER_SPAN) : start]
+        colours = {_COLOUR_WORDS[m] for w in before if (m := _as_meant(w, _COLOUR_WORDS))}
+        sizes = {_SIZE_WORDS[w] for w in before if w in _SIZE_WORDS}
+        lead = words[spans[n - 1][1] + 1 if n else 0 : start]
+        if n == len(spans) - 1:
+            lead = [*lead, "", *words[end + 1 :]]
+        mentions.append(Mention(frozenset(kinds), frozenset(colours), frozenset(sizes), _atoms(lead)))
+    return mentions
+
+
+def read_instruction(text: str, scene: VerifyScene) -> Reading:
+    """What the words of ``text`` say about ``scene`` (module docstring)."""
+    words = _WORD.findall(text.lower())
+    objects = scene.objects
+    mentions = tuple(_mentions(words, objects))
+    target = objects[scene.program.target]
+    colours = set(colour_terms(target.colour))
+    names_target = any(m.matches(target) for m in mentions) or (not mentions and bool(colours & set(words)))
+    scene_words = {w for o in objects for w in kind_terms(o.kind)}
+    foreign = next((w for w in words if w in _CATALOG_KIND_WORDS and w not in scene_words), None)
+    return Reading(_atoms(words), mentions, names_target, foreign)
+
+
+def _phrases(slot: Sequence[int], reading: Reading, scene: VerifyScene) -> list[Mention]:
+    """The phrases a reader attaches to one reference: those that can mean it (a text that names
+    it in no phrase, or with a wrong colour, says nothing of it)."""
+    return [m for m in reading.mentions if any(m.matches(scene.objects[i]) for i in slot)]
+
+
+def _meant(phrases: Sequence[Mention], scene: VerifyScene) -> tuple[int, ...]:
+    """Every object but the moved one that the most specific of ``phrases`` can mean."""
+    others = [i for i in range(len(scene.objects)) if i != scene.program.target]
+    candidates = [tuple(i for i in others if m.matches(scene.objects[i])) for m in phrases]
+    return min(candidates, key=len)
+
+
+def _understood_relation(relation: str, atoms: frozenset[str]) -> str | None:
+    """The relation the stated atoms give for a clause of ``relation``: itself when its atoms
+    are stated; for a side, the opposite side when that is what is stated, one half of a
+    diagonal, or "near" when only nearness is stated; None when the text says nothing of it."""
+    needed = RELATION_ATOMS[relation]
+    if set(needed) <= atoms:
+        return relation
+    if relation in DIRECTIONS:
+        read = [a if a in atoms else OPPOSITE_ATOMS[a] for a in needed if a in atoms or OPPOSITE_ATOMS[a] in atoms]
+        if read:
+            return _DIRECTION_OF_ATOMS[frozenset(read)]
+    return "near" if "near" in atoms else None
+
+
+def understood_program(reading: Reading, scene: VerifyScene) -> Program | None:
+    """The task's program as the text tells it (module docstring); None when it tells no clause.
+    A clause's relation is read from the atoms leading up to its references' phrases (the whole
+    text's when those state none: "left of the bowl and the plate")."""
+    clauses = []
+    for clause in scene.program.clauses:
+        phrases = [_phrases(slot, reading, scene) for slot in clause.candidates]
+        if not phrases[0]:
+            continue
+        atoms = frozenset().union(*(m.atoms for slot in phrases for m in slot)) or reading.atoms
+        relation = _understood_relation(clause.relation, atoms)
+        if relation == "between" and not phrases[1]:
+            relation = "near" if "near" in atoms else None
+        if relation is None:
+            continue
+        kept = tuple(_meant(p, scene) for p in (phrases if relation == "between" else phrases[:1]))
+        clauses.append(Clause(relation=relation, refs=tuple(s[0] for s in kept), candidates=kept))
+    return Program(target=scene.program.target, clauses=tuple(clauses)) if clauses else None
+
+
+# --- answering ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Answer:
+    """One verifier's answer to one unit: the verdict, the click (pixels) when placed, a reason."""
+
+    verdict: str
+    click: tuple[float, float] | None
+    reason: str
+
+
+def _pick(rng: np.random.Generator, options: Sequence[str]) -> str:
+    return options[int(rng.integers(len(options)))]
+
+
+def _reason(verifier: Verifier, rng: np.random.Generator, why: str, kind: str = "") -> str:
+    if rng.random() >= verifier.reason_rate:
+        return ""
+    return _pick(rng, _REASONS[why]).format(kind=kind)
+
+
+def _pixel(scene: VerifyScene, point: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """Where a table point ``(2,)`` appears in the before image at its native ``image_size``."""
+    uv = scene.camera.project(np.array([[point[0], point[1], TABLE_TOP_Z]]))[0]
+    return uv * np.array([image_size[0] / scene.camera.width, image_size[1] / scene.camera.height])
+
+
+def _miss(verifier: Verifier, rng: np.random.Generator, uv: np.ndarray, image_size: tuple[int, int]) -> tuple:
+    """A human click aimed at ``uv``: a heavy-tailed error, kept inside the image."""
+    error = verifier.click_error * image_size[0] * rng.standard_t(verifier.tail, size=2)
+    u, v = np.clip(uv + error, 0.0, np.array(image_size, float) - 0.1)
+    return float(u), float(v)
+
+
+def _placement(rng: np.random.Generator, program: Program, scene: VerifyScene) -> np.ndarray | None:
+    """A place where ``program`` holds, the plainer the likelier (chance in proportion to the
+    margin); None where the generator's sampler finds none (or the object is already there)."""
+    points = feasible_placements(rng, program, scene.layout, _PLACEMENTS)
+    if not len(points):
+        return None
+    margins = program_margin(program, points, scene.layout) + 1e-9
+    return points[int(rng.choice(len(points), p=margins / margins.sum()))]
+
+
+def _good_answer(
+    verifier: Verifier, rng: np.random.Generator, text: str, scene: VerifyScene, image_size: tuple[int, int]
+) -> Answer:
+    reading = read_instruction(text, scene)
+    program = understood_program(reading, scene) if reading.names_target else None
+    if program is None:
+        if rng.random() < verifier.patience:
+            why = "not_in_scene" if reading.foreign else ("no_object" if not reading.names_target else "no_place")
+            return Answer("cannot_follow", None, _reason(verifier, rng, why, reading.foreign or ""))
+        guess = scene.layout.centres[int(rng.integers(len(scene.objects)))] + rng.normal(0.0, 0.1, size=2)
+        return Answer("placed", _miss(verifier, rng, _pixel(scene, guess, image_size), image_size), "")
+    several = [c for c in program.clauses if any(len(slot) > 1 for slot in c.candidates)]
+    rate = verifier.several_rate * (FREE_CHOICE_FACTOR if _FREE_CHOICE.search(text.lower()) else 1.0)
+    if several and rng.random() < rate:
+        kind = scene.objects[several[0].candidates[0][0]].kind
+        return Answer("several_fit", None, _reason(verifier, rng, "several", kind))
+    point = _placement(rng, program, scene)
+    if point is None:
+        return Answer("cannot_follow", None, _reason(verifier, rng, "already_there"))
+    return Answer("placed", _miss(verifier, rng, _pixel(scene, point, image_size), image_size), "")
+
+
+def answer_unit(
+    verifier: Verifier, rng: np.random.Generator, text: str, scene: VerifyScene, image_size: tuple[int, int]
+) -> Answer:
+    """What ``verifier`` answers for ``text`` shown with ``scene``'s before image."""
+    if verifier.kind == "good":
+        return _good_answer(verifier, rng, text, scene, image_size)
+    if verifier.kind == "always_cannot_follow":
+        return Answer("cannot_follow", None, _reason(verifier, rng, "bad"))
+    if verifier.kind == "random_click":
+        u, v = rng.uniform(0.0, 1.0, size=2) * (np.array(image_size, float) - 0.1)
+        return Answer("placed", (float(u), float(v)), "")
+    if verifier.kind == "centre_click":
+        centre = np.array(image_size, float) / 2.0
+        u, v = centre + rng.normal(0.0, 0.01 * image_size[0], size=2)
+        return Answer("placed", (float(u), float(v)), "")
+    raise CrowdError(f"unknown verifier kind {verifier.kind!r}")
+
+
+def unit_seconds(verifier: Verifier, rng: np.random.Generator, first: bool) -> float:
+    """Seconds the verifier spends on one unit (the HIT's ``seconds_k``)."""
+    if verifier.kind == "good":
+        seconds = verifier.seconds_per_unit * rng.lognormal(0.0, 0.4) * (1.3 if first else 1.0)
+        return float(np.clip(seconds, 4.0, 300.0))
+    return float(rng.uniform(1.0, 5.0))
+
+
+def answer_fields(k: int, answer: Answer, seconds: float) -> dict[str, str]:
+    """Unit k's answer fields as the verify HIT writes them (the contract's names and formats)."""
+    x, y = (f"{c:.1f}" for c in answer.click) if answer.click else ("", "")
+    return {
+        f"click_x_{k}": x,
+        f"click_y_{k}": y,
+        f"verdict_{k}": answer.verdict,
+        f"reason_{k}": answer.reason,
+        f"seconds_{k}": f"{seconds:.1f}",
+    }
+
+
+# --- the batch ---------------------------------------------------------------------------------
+
+
+def _input_columns(batch_dir: Path, manifest: Mapping[str, Any]) -> list[str]:
+    """The batch's input columns: batch.json's ``input_columns``, else input.csv's header."""
+    if "input_columns" in manifest:
+        return list(manifest["input_columns"])
+    with open(batch_dir / INPUT_NAME, newline="", encoding="utf-8") as handle:
+        return next(csv.reader(handle), [])
+
+
+def _image_size(unit: Mapping[str, Any], scene: VerifyScene) -> tuple[int, int]:
+    size = unit.get("image_size") or (scene.camera.width, scene.camera.height)
+    return int(size[0]), int(size[1])
+
+
+def _eligible(pool: Sequence[Verifier], batch_id: str, hit: Mapping[str, Any]) -> list[Verifier]:
+    authors = set(hit.get("author_hashes", ()))
+    return [v for v in pool if author_hash(batch_id, v.worker_id) not in authors]
+
+
+def simulate_verify_batch(
+    batch_dir: Path,
+    ws: Workspace,
+    config: CrowdConfig,
+    force: bool = False,
+    on_hit: Callable[[int, int], None] | None = None,
+) -> SimulationSummary:
+    """Fill every assignment of the verify batch at ``batch_dir`` with simulated verifiers; see
+    the module docstring. Arguments as ``crowd.simulate_batch``."""
+    batch_dir = Path(batch_dir)
+    manifest = load_manifest(batch_dir)
+    if manifest.get("kind") != "verify":
+        raise CrowdError(f"{batch_dir} is not a verify batch (batch.json kind is {manifest.get('kind', 'write')!r})")
+    settings = manifest["settings"]
+    assignments = int(settings["assignments"])
+    results_path = batch_dir / RESULTS_NAME
+    check_overwrite(results_path, force)
+    columns = _input_columns(batch_dir, manifest)
+    inputs = read_inputs(batch_dir, columns)
+    scenes = load_verify_scenes(ws, [u["task_id"] for h in manifest["hits"] for u in h["units"]])
+    pool = make_verifiers(config)
+    batch_id = manifest["batch_id"]
+    batch_no = int(hashlib.sha256(batch_id.encode()).hexdigest()[:8], 16)
+    created = created_at(manifest)
+    duration = int(settings["assignment_duration_seconds"])
+    fixed = fixed_fields(manifest)
+    clocks = {v.index: created + timedelta(minutes=v.arrival_minutes) for v in pool}
+    done_by: dict[int, int] = {}
+    rows = []
+    for number, hit in enumerate(manifest["hits"], start=1):
+        hit_index = int(hit["hit_index"])
+        eligible = _eligible(pool, batch_id, hit)
+        if len(eligible) < assignments:
+            raise CrowdError(
+                f"HIT {hit['hit_id']} needs {assignments} verifiers who did not write its instructions, but only "
+                f"{len(eligible)} of the {config.workers} simulated workers are eligible; use more --workers"
+            )
+        weights = np.array([v.productivity for v in eligible])
+        pick_rng = np.random.default_rng([config.seed, _PICK_STREAM, batch_no, hit_index])
+        chosen = pick_rng.choice(len(eligible), size=assignments, replace=False, p=weights / weights.sum())
+        for slot, pick in enumerate(chosen, start=1):
+            verifier = eligible[int(pick)]
+            rng = np.random.default_rng([config.seed, _ANSWER_STREAM, batch_no, hit_index, slot])
+            answers: dict[str, str] = {"batch_id": batch_id, "hit_id": hit["hit_id"]}
+            seconds_total = 0.0
+            for unit in hit["units"]:
+                scene = scenes[unit["task_id"]]
+                answer = answer_unit(verifier, rng, unit["text"], scene, _image_size(unit, scene))
+                seconds = unit_seconds(verifier, rng, first=unit["position"] == 1)
+                seconds_total += seconds
+                answers.update(answer_fields(int(unit["position"]), answer, seconds))
+            first_time = verifier.index not in done_by
+            if verifier.kind == "good":
+                overhead = rng.uniform(10, 40) + (rng.uniform(30, 90) if first_time else 0.0)
+            else:
+                overhead = rng.uniform(1, 6)
+            work = int(min(duration - 1, math.ceil(seconds_total + overhead)))
+            accept = max(clocks[verifier.index], created) + timedelta(seconds=float(rng.exponential(40.0)) + 1.0)
+            accept = accept.replace(microsecond=0)
+            clocks[verifier.index] = accept + timedelta(seconds=work)
+            done_by[verifier.index] = done_by.get(verifier.index, 0) + 1
+            assignment_id = mturk_like_id("assignment", config.seed, batch_id, hit["hit_id"], slot)
+            hit_inputs = {c: inputs[hit["hit_id"]][c] for c in columns}
+            rows.append(
+                assignment_row(
+                    fixed, hit["hit_id"], assignment_id, verifier.worker_id, verifier.approvals, accept, work,
+                    answers, hit_inputs,
+                )
+            )  # fmt: skip
+        if on_hit:
+            on_hit(number, len(manifest["hits"]))
+    write_results_csv(results_path, rows, columns)
+    kinds: dict[str, int] = {}
+    for v in pool:
+        kinds[v.kind] = kinds.get(v.kind, 0) + 1
+    by_kind: dict[str, int] = {}
+    for index, count in done_by.items():
+        by_kind[pool[index].kind] = by_kind.get(pool[index].kind, 0) + count
+    workers_path = batch_dir / WORKERS_NAME
+    extra = {"batch_kind": "verify", "source_batches": list(manifest.get("source_batches", []))}
+    write_workers_file(workers_path, manifest, config, pool, done_by, kinds, VERIFIER_BAD_KINDS, extra)
+    return SimulationSummary(
+        batch_id=batch_id,
+        results=results_path,
+        workers_file=workers_path,
+        assignments=len(rows),
+        workers_used=len(done_by),
+        kinds=kinds,
+        assignments_by_kind=by_kind,
+    )
