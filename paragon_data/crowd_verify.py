@@ -15,26 +15,27 @@ the tasks' programs, scenes and cameras from the workspace, and writes
   ``VERIFIER_BAD_KINDS``), ``"batch_kind": "verify"`` and ``"source": "simulated"``.
 
 **How a good verifier reads an instruction.** Only from what a person could know: the words
-against the scene in the image. ``read_instruction`` finds the sides and relations the text
-states (the one vocabulary, ``relations.RELATION_WORDS``, with its "right next to", "on top of"
-and "on its left" rules) and the scene's objects it names (kinds, synonyms and colours:
-``qc.kind_terms``, ``qc.colour_terms``; a typo of one letter in a word that is no English word is
-read as meant), each noun phrase with the colour and size words before it.
-``understood_program`` then rebuilds the task's program as the text tells it: a clause whose
-sides are stated is kept, one stated with the opposite side is flipped (the verifier follows the
-words, so the click lands wrong), one said only vaguely ("by the bowl") becomes "near", one the
-text leaves out is dropped (the click then satisfies the rest and the dropped clause only by
-chance), and each reference is every object its phrase can mean (an under-specified "the bowl"
-fits several bowls, a wrong colour another object). Which phrase belongs to which clause is
-taken as a reader would attach it, without parsing: the phrase that can mean the clause's
-reference, where there is one. The
-verifier places the object where that understood program holds, as the generator would
-(``tasks.feasible_placements``), preferring places where it plainly holds (chance in
-proportion to the margin), projects it with the scene's stored camera (``Camera.project``) and
-misses by a human pixel error: a Student-t (heavy tail) of a few percent of the image width.
-A text that names no object of the scene, not the moved one, or no place it can read is
-answered "cannot follow" (or, now and then, with a guess); words that fit several objects get
-"several places fit" at the verifier's own rate.
+against the scene in the image. ``read_instruction`` finds the noun phrases that name the scene's
+objects (kinds and their synonyms, ``qc.kind_terms``, with the colour and size words before
+them, ``qc.colour_terms``; a one-letter typo in a word that is no English word is read as
+meant) and the sides and relations stated before each phrase (the one vocabulary,
+``relations.RELATION_WORDS``, with its "right next to", "on top of" and "on its left" rules).
+``understood_program`` rebuilds the task's program as the text tells it. A reader attaches to
+each clause the phrases that can mean its reference (no parser: a text that names the
+reference in no phrase, or with a wrong colour, says nothing of that clause, which is then
+dropped, and the click satisfies it only by chance); the clause's relation is read from the
+sides stated before those phrases: kept when they are its own, flipped when they are the
+opposite (the verifier follows the words, so the click lands wrong), "near" when the text is
+vague ("by the bowl"). Each reference is every object its phrase can mean (an under-specified
+"the bowl" fits several bowls). The verifier places the object where the understood program
+holds, as the generator would (``tasks.feasible_placements``), preferring places where it
+plainly holds (chance in proportion to the squared margin: people put the object well inside
+"left of the bowl", not on its edge), projects that point with the scene's stored camera
+(``Camera.project``) and misses it by a human pixel error: a Student-t (heavy tail) scaled to
+1-2.5% of the image width. A text that names no object of the scene, not the moved one, or no
+place it can read is answered "cannot follow" (now and then with a guess), as is one whose place
+the object already holds; words that fit several objects get "several places fit" at the
+verifier's own rate, less often where the text says any will do ("either of the mugs").
 
 The author's kind in the write batch's ``simulated_workers.json`` is deliberately *not* used:
 a verifier cannot know who wrote a text, and ``benchmarks/verify.py`` measures how well
@@ -475,11 +476,11 @@ def _miss(verifier: Verifier, rng: np.random.Generator, uv: np.ndarray, image_si
 
 def _placement(rng: np.random.Generator, program: Program, scene: VerifyScene) -> np.ndarray | None:
     """A place where ``program`` holds, the plainer the likelier (chance in proportion to the
-    margin); None where the generator's sampler finds none (or the object is already there)."""
+    squared margin); None where the generator's sampler finds none (or the object is already there)."""
     points = feasible_placements(rng, program, scene.layout, _PLACEMENTS)
     if not len(points):
         return None
-    margins = program_margin(program, points, scene.layout) + 1e-9
+    margins = program_margin(program, points, scene.layout) ** 2 + 1e-12
     return points[int(rng.choice(len(points), p=margins / margins.sum()))]
 
 
