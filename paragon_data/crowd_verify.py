@@ -32,7 +32,7 @@ holds, as the generator would (``tasks.feasible_placements``), preferring places
 plainly holds (chance in proportion to the squared margin: people put the object well inside
 "left of the bowl", not on its edge), projects that point with the scene's stored camera
 (``Camera.project``) and misses it by a human pixel error: a Student-t (heavy tail) scaled to
-1-2.5% of the image width. A text that names no object of the scene, not the moved one, or no
+0.8-2.5% of the image width. A text that names no object of the scene, not the moved one, or no
 place it can read is answered "cannot follow" (now and then with a guess), as is one whose place
 the object already holds; words that fit several objects get "several places fit" at the
 verifier's own rate, less often where the text says any will do ("either of the mugs").
