@@ -560,6 +560,29 @@ def _image_size(unit: Mapping[str, Any], scene: VerifyScene) -> tuple[int, int]:
     return int(size[0]), int(size[1])
 
 
+_SETTINGS = ("assignments", "assignment_duration_seconds", "auto_approval_delay_seconds", "lifetime_seconds",
+             "title", "description", "keywords", "reward_usd")  # fmt: skip
+
+
+def _check_manifest(batch_dir: Path, manifest: Mapping[str, Any]) -> None:
+    """CrowdError naming the first field a verify batch.json lacks (what simulation reads)."""
+    where = batch_dir / "batch.json"
+    for key in ("batch_id", "created_at", "settings", "hits"):
+        if key not in manifest:
+            raise CrowdError(f"{where}: no {key!r}; is this a batch made by make-hits --kind verify?")
+    missing = [key for key in _SETTINGS if key not in manifest["settings"]]
+    if missing:
+        raise CrowdError(f"{where}: settings lack {', '.join(missing)}")
+    for n, hit in enumerate(manifest["hits"], start=1):
+        for key in ("hit_id", "hit_index", "units"):
+            if key not in hit:
+                raise CrowdError(f"{where}: HIT {n} has no {key!r}")
+        for unit in hit["units"]:
+            for key in ("position", "task_id", "text"):
+                if key not in unit:
+                    raise CrowdError(f"{where}: a unit of HIT {hit['hit_id']} has no {key!r}")
+
+
 def _eligible(pool: Sequence[Verifier], batch_id: str, hit: Mapping[str, Any]) -> list[Verifier]:
     authors = set(hit.get("author_hashes", ()))
     return [v for v in pool if author_hash(batch_id, v.worker_id) not in authors]
@@ -578,6 +601,7 @@ def simulate_verify_batch(
     manifest = load_manifest(batch_dir)
     if manifest.get("kind") != "verify":
         raise CrowdError(f"{batch_dir} is not a verify batch (batch.json kind is {manifest.get('kind', 'write')!r})")
+    _check_manifest(batch_dir, manifest)
     settings = manifest["settings"]
     assignments = int(settings["assignments"])
     results_path = batch_dir / RESULTS_NAME

@@ -324,7 +324,7 @@ def _verifier_fields() -> dict[str, Any]:
 def test_bad_kinds_behave_as_named(ws: Workspace, verify_dir: Path, tmp_path: Path) -> None:
     folder = tmp_path / "bad"
     shutil.copytree(verify_dir, folder)
-    (folder / C.RESULTS_NAME).unlink()
+    (folder / C.RESULTS_NAME).unlink(missing_ok=True)
     crowd = CrowdConfig(workers=9, seed=3, bad_fraction=1.0)
     summary = V.simulate_verify_batch(folder, ws, crowd)
     kinds = {w: e["kind"] for w, e in json.loads(summary.workers_file.read_text())["workers"].items()}
@@ -413,7 +413,7 @@ def test_the_same_seed_gives_identical_files_and_another_seed_does_not(
 ) -> None:
     again = tmp_path / "again"
     shutil.copytree(verify_dir, again)
-    (again / C.RESULTS_NAME).unlink()
+    (again / C.RESULTS_NAME).unlink(missing_ok=True)
     V.simulate_verify_batch(again, ws, CROWD)
     assert (again / C.RESULTS_NAME).read_bytes() == simulated.results.read_bytes()
     assert (again / C.WORKERS_NAME).read_bytes() == simulated.workers_file.read_bytes()
@@ -428,10 +428,23 @@ def test_each_simulator_refuses_the_other_kind(verify_dir: Path, write_dir: Path
         C.simulate_batch(verify_dir, ws, CROWD)
 
 
+def test_a_manifest_lacking_what_simulation_reads_is_refused_by_name(verify_dir: Path, ws: Workspace, tmp_path: Path):
+    folder = tmp_path / "broken"
+    shutil.copytree(verify_dir, folder)
+    (folder / C.RESULTS_NAME).unlink(missing_ok=True)
+    manifest = H.load_manifest(folder)
+    del manifest["hits"][1]["units"][0]["text"]
+    (folder / H.MANIFEST_NAME).write_text(json.dumps(manifest), encoding="utf-8")
+    result = runner.invoke(app, ["simulate-workers", str(folder), "-w", str(ws.root)])
+    assert result.exit_code != 0 and "Traceback" not in result.output
+    assert f"a unit of HIT {manifest['hits'][1]['hit_id']} has no 'text'" in result.output.replace("\n", "")
+    assert not (folder / C.RESULTS_NAME).exists()
+
+
 def test_cli_simulate_workers_dispatches_a_verify_batch(verify_dir: Path, ws: Workspace, tmp_path: Path) -> None:
     folder = tmp_path / "cli"
     shutil.copytree(verify_dir, folder)
-    (folder / C.RESULTS_NAME).unlink()
+    (folder / C.RESULTS_NAME).unlink(missing_ok=True)
     result = runner.invoke(
         app, ["simulate-workers", str(folder), "-w", str(ws.root), "--workers", "30", "--seed", "1", "--json"]
     )
