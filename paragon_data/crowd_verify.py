@@ -109,18 +109,22 @@ from paragon_data.tasks import feasible_placements
 from paragon_data.workspace import Workspace
 
 __all__ = [
+    "Answer",
     "VERDICTS",
     "VERIFIER_BAD_KINDS",
     "Mention",
     "Reading",
     "VerifyScene",
     "Verifier",
+    "answer_fields",
     "answer_unit",
+    "author_hash",
     "load_verify_scenes",
     "make_verifiers",
     "read_instruction",
     "simulate_verify_batch",
     "understood_program",
+    "unit_seconds",
 ]
 
 VERDICTS: tuple[str, ...] = ("placed", "cannot_follow", "several_fit")
@@ -584,8 +588,11 @@ def _check_manifest(batch_dir: Path, manifest: Mapping[str, Any]) -> None:
 
 
 def _eligible(pool: Sequence[Verifier], batch_id: str, hit: Mapping[str, Any]) -> list[Verifier]:
-    authors = set(hit.get("author_hashes", ()))
-    return [v for v in pool if author_hash(batch_id, v.worker_id) not in authors]
+    """The verifiers who may take ``hit``: none whose hash is in its ``author_hashes`` (as the
+    MTurk page checks) nor who is named as a unit's ``author_worker_id``."""
+    hashes = set(hit.get("author_hashes", ()))
+    authors = {u.get("author_worker_id") for u in hit["units"]}
+    return [v for v in pool if v.worker_id not in authors and author_hash(batch_id, v.worker_id) not in hashes]
 
 
 def simulate_verify_batch(

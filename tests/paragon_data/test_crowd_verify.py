@@ -10,8 +10,11 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 import re
 import shutil
+import subprocess
+import sys
 from datetime import datetime
 from pathlib import Path
 from typing import Any, Sequence
@@ -419,6 +422,13 @@ def test_the_same_seed_gives_identical_files_and_another_seed_does_not(
     assert (again / C.WORKERS_NAME).read_bytes() == simulated.workers_file.read_bytes()
     V.simulate_verify_batch(again, ws, CrowdConfig(workers=30, seed=9, bad_fraction=0.2))
     assert (again / C.RESULTS_NAME).read_bytes() != simulated.results.read_bytes()
+    # another process with another string hashing gives the same bytes (no set order leaks in)
+    (again / C.RESULTS_NAME).unlink()
+    command = [sys.executable, "-m", "paragon_data", "simulate-workers", str(again), "-w", str(ws.root)]
+    command += ["--workers", "30", "--seed", "1", "--bad-fraction", "0.2"]
+    env = {**os.environ, "PYTHONHASHSEED": "12345", "PYTHONPATH": str(Path(V.__file__).parents[1])}
+    subprocess.run(command, check=True, capture_output=True, env=env)
+    assert (again / C.RESULTS_NAME).read_bytes() == simulated.results.read_bytes()
 
 
 def test_each_simulator_refuses_the_other_kind(verify_dir: Path, write_dir: Path, ws: Workspace) -> None:
