@@ -89,7 +89,7 @@ from paragon_data.crowd import (
     write_workers_file,
 )
 from paragon_data.hits import INPUT_NAME, load_manifest
-from paragon_data.instructions import ObjectWords
+from paragon_data.instructions import ObjectWords, plural
 from paragon_data.lexicon import dictionary_words
 from paragon_data.mturk_format import write_results_csv
 from paragon_data.programs import Clause, Program, program_margin
@@ -134,12 +134,12 @@ MEAN_SECONDS_PER_UNIT = 20.0  # a good verifier: read the sentence, find the obj
 _KINDS_STREAM, _PERSONA_STREAM, _PICK_STREAM, _ANSWER_STREAM = 10, 11, 12, 13
 # Where a good verifier places the object: the generator's own sampler, with no minimum margin
 # (a person needs the words to hold, not to hold by a margin).
-_PLACEMENTS = GenerateConfig(placement_candidates=768, placement_margin=0.0)
+_PLACEMENTS = GenerateConfig(placement_margin=0.0)
 _DIRECTION_OF_ATOMS: dict[frozenset[str], str] = {frozenset(RELATION_ATOMS[r]): r for r in DIRECTIONS}
 _WORD = re.compile(r"[a-z]+")
-# "either of the mugs", "any of", "one of", "a mug": the writer says any of them will do, so a
+# "either of the mugs", "any of", "one of", "left of a mug": the writer says any of them will do, so a
 # verifier answers "several places fit" less often (by this factor).
-_FREE_CHOICE = re.compile(r"\b(either|any|one) of\b|^(\w+ )?an? |\b(of|to|near|by|beside) an? ")
+_FREE_CHOICE = re.compile(r"\b(either|any|one) of\b|\b(of|to|near|by|beside|and) an? ")
 FREE_CHOICE_FACTOR = 0.3
 # Every word that names some kind of the catalog: one of them naming nothing in the scene is a
 # sign the text is about another picture ("the yellow box").
@@ -156,7 +156,7 @@ _REASONS: dict[str, tuple[str, ...]] = {
     "no_place": ("it doesn't say where", "no location given", 'says "over there", but where?', ""),
     "not_in_scene": ("there is no {kind} in the picture", "I don't see a {kind}", "no {kind} here", ""),
     "already_there": ("it is already there", "nothing to move, it's already in place", ""),
-    "several": ("there are two {kind}s, either works", "more than one {kind}, could be any", "several fit", ""),
+    "several": ("there are two {kinds}, either works", "more than one {kind}, could be any", "several fit", ""),
     "bad": ("unclear", "", "", "n/a"),
 }
 
@@ -462,7 +462,7 @@ def _pick(rng: np.random.Generator, options: Sequence[str]) -> str:
 def _reason(verifier: Verifier, rng: np.random.Generator, why: str, kind: str = "") -> str:
     if rng.random() >= verifier.reason_rate:
         return ""
-    return _pick(rng, _REASONS[why]).format(kind=kind)
+    return _pick(rng, _REASONS[why]).format(kind=kind, kinds=plural(kind))
 
 
 def _pixel(scene: VerifyScene, point: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
