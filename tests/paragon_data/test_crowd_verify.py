@@ -411,6 +411,7 @@ def test_results_are_mturk_shaped_with_the_contracts_fields(simulated, verify_di
     assert verdicts == set(V.VERDICTS)
 
 
+@pytest.mark.slow  # runs the command in a second process
 def test_the_same_seed_gives_identical_files_and_another_seed_does_not(
     simulated, verify_dir: Path, ws: Workspace, tmp_path: Path
 ) -> None:
