@@ -346,6 +346,8 @@ class QCConfig:
     worker_min_gold_agreement: float = 0.5  # flag: gold accuracy below this, with worker_confidence
     worker_confidence: float = 0.95  # flag only when the posterior probability of the above exceeds this
     worker_min_median_seconds: float = 6.0  # flag: median seconds per pair below this
+    worker_min_followed: float = 0.5  # flag: share of verifications following the writer's instructions below this
+    verify_min_verifications: int = 2  # verifiers an instruction needs before verification approves or reviews it
     semantic: bool = False  # off_topic_semantic runs (sentence embeddings: tens of minutes per 100K new answers on CPU)
     semantic_margin: float = 0.1  # off_topic_semantic: another pair's similarity exceeds its own by this
 
@@ -370,6 +372,7 @@ class QCConfig:
             "worker_max_failure_rate",
             "worker_min_gold_agreement",
             "worker_confidence",
+            "worker_min_followed",
             "semantic_margin",
         ):
             value = getattr(self, name)
@@ -377,6 +380,7 @@ class QCConfig:
                 raise ConfigError(f"qc.{name}={value}: expected a fraction in [0, 1]")
         for name in (
             "duplicate_min_words", "duplicate_same_task_min_words", "worker_min_answers", "worker_min_gold",
+            "verify_min_verifications",
         ):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ConfigError(f"qc.{name}={getattr(self, name)}: expected at least 1")

@@ -6,7 +6,8 @@ never see thresholds, which units were gold, the answer they were compared with,
 thresholds invite gaming, gold answers leak, and internal terms read as an accusation. So each QC
 rule name maps to a fixed sentence saying what to do differently, and a rule this module does not
 know (QC may add rules) gets a generic sentence. The rule names are ``paragon_data.config.QC_RULES``
-plus ``model_check`` (``qc --with-model``).
+plus ``model_check`` (``qc --with-model``) and ``not_followed`` (no verifier could follow the
+instruction, ``paragon_data.verification``).
 
 A message is built from whole sentences and cut to the platform's limit at a sentence boundary,
 never inside a word: MTurk's RequesterFeedback takes 1,024 characters.
@@ -23,6 +24,7 @@ __all__ = [
     "MTURK_FEEDBACK_MAX",
     "RULE_SENTENCES",
     "GENERIC_SENTENCE",
+    "NOT_FOLLOWED",
     "rule_sentence",
     "worker_message",
     "cut_at_sentence",
@@ -80,7 +82,13 @@ RULE_SENTENCES: Mapping[str, str] = {
     "model_check": (
         "the description may not match where the object ended up; please check its new place in the second picture."
     ),
+    "not_followed": (
+        "other people could not place the object from the description; please say clearly which object to move "
+        "and where it goes."
+    ),
 }
+# QC's reason (for the requester) when no verifier could follow an instruction (rule ``not_followed``).
+NOT_FOLLOWED = "people could not follow it"
 GENERIC_SENTENCE = (
     "the description did not follow the task's instructions; please read them again and say which "
     "object moved and where."

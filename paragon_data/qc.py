@@ -77,14 +77,14 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
 import duckdb
 
-from paragon_data import scratch
+from paragon_data import scratch, verification
 from paragon_data.catalog import KINDS, PALETTE
 from paragon_data.config import QCConfig, as_dict
 from paragon_data.instructions import plural
@@ -251,6 +251,8 @@ class QCResult:
     n_model_checked: int = 0  # answers the model check ran on (``qc_model_checks`` rows)
     n_model_unrun: int = 0  # answers it could not run on (no text to read)
     n_semantic_checked: int = 0  # answers off_topic_semantic compared (``semantic`` on)
+    # the verification round (``paragon_data.verification.verification_counts``)
+    verification: dict[str, int] = field(default_factory=dict)
 
 
 def _list(values: list[str] | tuple[str, ...]) -> str:
@@ -304,6 +306,8 @@ def run_qc(
         try:
             # The rules work on temporary and scratch tables only; the transaction covers what is stored.
             _prepare(con, config, examples, targets, model_scores, semantic)
+            verification.prepare_qc(con, config.verify_min_verifications)
+            verified = verification.verification_counts(con)
             _evaluate(con, config)
             _failures(con, config, rules, with_model)
             con.execute("BEGIN TRANSACTION")
@@ -342,6 +346,7 @@ def run_qc(
             for table in (
                 "qc_terms", "qc_rel_words", "qc_rel_need", "qc_common", "qc_dict",
                 "qc_unseen", "qc_example_words", "qc_model_scores", "qc_worker_evidence", "qc_semantic",
+                *verification.QC_TABLES,
             ):  # fmt: skip
                 con.execute(f"DROP TABLE IF EXISTS temp.{table}")
             con.execute("DROP VIEW IF EXISTS temp.qc_eval")
@@ -363,6 +368,7 @@ def run_qc(
         n_model_checked=len(model_scores),
         n_model_unrun=n_unrun,
         n_semantic_checked=sum(1 for r in semantic if r[1] is not None and r[2] is not None),
+        verification=verified,
     )
 
 
@@ -816,7 +822,8 @@ def _failures(con: duckdb.DuckDBPyConnection, config: QCConfig, rules: dict[str,
         f"'reason': {_REASONS[rule].format(**settings)}}} END"
         for rule, action in sorted(rules.items(), key=lambda item: (item[1], item[0]))
     ]
-    failures = f"list_filter([{', '.join(items)}], lambda f: f IS NOT NULL)" if items else "[]"
+    listed = f"list_filter([{', '.join(items)}], lambda f: f IS NOT NULL)" if items else "[]"
+    failures = verification.waived_failures_sql(listed)
     model = "m.success" if with_model else "CAST(NULL AS DOUBLE)"
     scratch.keep(
         con,
@@ -827,7 +834,8 @@ def _failures(con: duckdb.DuckDBPyConnection, config: QCConfig, rules: dict[str,
             FROM (SELECT aid, answer_id, assignment_id, position, worker_id, source, seconds, gold, f_empty,
                          f_failed_gold, names_target, relation_ok, {failures} AS failures
                   FROM (SELECT e.*, {model} AS model_success FROM qc_eval e
-                        {"LEFT JOIN qc_model_scores m USING (answer_id)" if with_model else ""})))""",
+                        {"LEFT JOIN qc_model_scores m USING (answer_id)" if with_model else ""}) e
+                  LEFT JOIN qc_verify_instructions v USING (answer_id)))""",
     )
 
 
@@ -864,11 +872,22 @@ def _worker_evidence(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     """``qc_worker_evidence``: per worker, the posterior probability that their gold accuracy is
     under ``worker_min_gold_agreement`` (gold units passed against missed; unread units count for
     neither) and that their share of reject-level answers is over ``worker_max_failure_rate``.
-    One row per worker, computed in Python: workers are few beside answers."""
+    One row per worker, computed in Python: workers are few beside answers.
+
+    From the verification round (``qc_verify_workers``): ``p_misplacing``, that a verifier places
+    verify gold units right less often than ``worker_min_gold_agreement`` (placed right against
+    placed wrong or "cannot follow"), and ``p_unfollowed``, that a writer's instructions are
+    followed less often than ``worker_min_followed`` (verifications that succeeded against the
+    others)."""
     rows = con.execute(
-        """SELECT worker_id, count(*) FILTER (WHERE gold_passed), count(*) FILTER (WHERE gold_missed),
-                  count(*) FILTER (WHERE NOT rejected), count(*) FILTER (WHERE rejected)
-           FROM qc_failed WHERE worker_id IS NOT NULL GROUP BY 1"""
+        """WITH f AS (SELECT worker_id, count(*) FILTER (WHERE gold_passed) AS passed,
+                             count(*) FILTER (WHERE gold_missed) AS missed,
+                             count(*) FILTER (WHERE NOT rejected) AS ok, count(*) FILTER (WHERE rejected) AS failed
+                      FROM qc_failed WHERE worker_id IS NOT NULL GROUP BY 1)
+           SELECT worker_id, coalesce(passed, 0), coalesce(missed, 0), coalesce(ok, 0), coalesce(failed, 0),
+                  coalesce(vg_passed, 0), coalesce(vg_missed, 0), coalesce(n_followed, 0),
+                  coalesce(n_verified, 0) - coalesce(n_followed, 0)
+           FROM f FULL JOIN qc_verify_workers USING (worker_id)"""
     ).fetchall()
     _words_table(
         con,
@@ -880,10 +899,18 @@ def _worker_evidence(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                 missed,
                 beta_below(config.worker_min_gold_agreement, passed, missed),
                 1.0 - beta_below(config.worker_max_failure_rate, failed, ok),
+                vg_passed,
+                vg_missed,
+                beta_below(config.worker_min_gold_agreement, vg_passed, vg_missed),
+                followed,
+                unfollowed,
+                beta_below(config.worker_min_followed, followed, unfollowed),
             )
-            for worker, passed, missed, ok, failed in rows
+            for worker, passed, missed, ok, failed, vg_passed, vg_missed, followed, unfollowed in rows
         ],
-        "worker_id VARCHAR, gold_passed INTEGER, gold_missed INTEGER, p_inaccurate DOUBLE, p_failing DOUBLE",
+        "worker_id VARCHAR, gold_passed INTEGER, gold_missed INTEGER, p_inaccurate DOUBLE, p_failing DOUBLE, "
+        "vg_passed INTEGER, vg_missed INTEGER, p_misplacing DOUBLE, followed INTEGER, unfollowed INTEGER, "
+        "p_unfollowed DOUBLE",
     )
 
 
@@ -893,8 +920,8 @@ def _workers(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int) -> N
     confidence = config.worker_confidence
     con.execute("DELETE FROM qc_workers")
     con.execute(
-        f"""INSERT INTO qc_workers
-        WITH w AS (
+        f"""INSERT INTO qc_workers BY NAME
+        WITH a AS (
             SELECT worker_id, any_value(source) AS source, count(DISTINCT assignment_id) AS n_assignments,
                    count(*) AS n_answers, count(*) FILTER (WHERE rejected) AS n_failed,
                    median(seconds) AS median_seconds,
@@ -903,9 +930,21 @@ def _workers(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int) -> N
             FROM qc_failed
             WHERE worker_id IS NOT NULL
             GROUP BY 1
+        ), w AS (  -- writers and verifiers (qc_verify_workers): one row per worker
+            SELECT worker_id, coalesce(a.source, v.source) AS source,
+                   coalesce(n_assignments, 0) + coalesce(v_assignments, 0) AS n_assignments,
+                   coalesce(n_answers, 0) AS n_answers, coalesce(n_failed, 0) AS n_failed, median_seconds,
+                   coalesce(n_gold, 0) AS n_gold, coalesce(n_gold_passed, 0) AS n_gold_passed,
+                   coalesce(n_verifications, 0) AS n_verifications, v_median_seconds AS verify_median_seconds,
+                   coalesce(n_verified, 0) AS n_verified, coalesce(n_followed, 0) AS n_followed
+            FROM a FULL JOIN qc_verify_workers v USING (worker_id)
         ), s AS (
-            SELECT *, n_failed / n_answers AS failure_rate,
-                   CASE WHEN n_gold > 0 THEN n_gold_passed / n_gold END AS gold_agreement
+            SELECT *, coalesce(n_failed / nullif(n_answers, 0), 0) AS failure_rate,
+                   CASE WHEN n_gold > 0 THEN n_gold_passed / n_gold END AS gold_agreement,
+                   vg_passed + vg_missed AS n_verify_gold, vg_passed AS n_verify_gold_passed,
+                   CASE WHEN vg_passed + vg_missed > 0 THEN vg_passed / (vg_passed + vg_missed) END
+                       AS verify_gold_agreement,
+                   CASE WHEN n_verified > 0 THEN n_followed / n_verified END AS followed_rate
             FROM w JOIN qc_worker_evidence USING (worker_id)
         ), r AS (
             SELECT *, list_filter([
@@ -920,11 +959,21 @@ def _workers(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int) -> N
                 CASE WHEN n_answers >= {config.worker_min_answers}
                           AND median_seconds < {config.worker_min_median_seconds}
                      THEN 'median ' || round(median_seconds, 1) || ' s per pair (under '
-                          || {config.worker_min_median_seconds} || ' s)' END], lambda x: x IS NOT NULL) AS why
+                          || {config.worker_min_median_seconds} || ' s)' END,
+                CASE WHEN vg_passed + vg_missed >= {config.worker_min_gold} AND p_misplacing > {confidence}
+                     THEN 'verify gold: ' || vg_passed || ' of ' || (vg_passed + vg_missed) || ' units placed right, '
+                          || 'P(accuracy < ' || CAST(round(100 * {config.worker_min_gold_agreement}) AS INTEGER)
+                          || '%) = ' || round(p_misplacing, 3) END,
+                CASE WHEN n_verified >= {config.worker_min_answers} AND p_unfollowed > {confidence}
+                     THEN 'instructions followed: ' || n_followed || ' of ' || n_verified || ' verifications, '
+                          || 'P(rate < ' || CAST(round(100 * {config.worker_min_followed}) AS INTEGER)
+                          || '%) = ' || round(p_unfollowed, 3) END], lambda x: x IS NOT NULL) AS why
             FROM s
         )
-        SELECT worker_id, {run_id}, source, n_assignments, n_answers, n_failed, failure_rate, median_seconds,
-               n_gold, n_gold_passed, gold_agreement, len(why) > 0, array_to_string(why, '; ')
+        SELECT worker_id, {run_id} AS run_id, source, n_assignments, n_answers, n_failed, failure_rate, median_seconds,
+               n_gold, n_gold_passed, gold_agreement, len(why) > 0 AS flagged, array_to_string(why, '; ') AS flag_reasons,
+               n_verifications, verify_median_seconds, n_verify_gold, n_verify_gold_passed, verify_gold_agreement,
+               n_verified, n_followed, followed_rate
         FROM r"""
     )
 
@@ -960,6 +1009,7 @@ def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: 
         " | ",
         "decision <> 'approve'",
     )
+    verify_decision, verify_reasons = verification.assignment_decision_sql(config.worker_min_gold, config.worker_confidence)
     con.execute(
         f"""INSERT INTO qc_decisions
         WITH d AS (
@@ -975,18 +1025,22 @@ def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: 
         ), r AS (
             SELECT s.assignment_id, coalesce(d.n_answers, 0) AS n_answers, coalesce(d.n_rejected, 0) AS n_rejected,
                    coalesce(d.n_review, 0) AS n_review, d.reasons, q.reasons AS quarantine, w.flagged, w.flag_reasons,
-                   o.decision AS o_decision, o.reason AS o_reason
+                   o.decision AS o_decision, o.reason AS o_reason, va.* EXCLUDE (assignment_id), e.vg_passed, e.vg_missed, e.p_misplacing
             FROM assignments s LEFT JOIN d USING (assignment_id) LEFT JOIN q USING (assignment_id)
             LEFT JOIN qc_workers w ON w.worker_id = s.worker_id
             LEFT JOIN qc_overrides o USING (assignment_id)
+            LEFT JOIN qc_verify_assignments va USING (assignment_id)  -- set for verify assignments only
+            LEFT JOIN qc_worker_evidence e ON e.worker_id = s.worker_id
         )
         SELECT assignment_id, {run_id},
                CASE WHEN o_decision IS NOT NULL THEN o_decision
+                    WHEN va_units IS NOT NULL THEN {verify_decision}
                     WHEN n_answers > 0 AND n_rejected >= {config.assignment_reject_share} * n_answers THEN 'reject'
                     WHEN n_answers = 0 OR n_rejected + n_review > 0 OR quarantine IS NOT NULL
                          OR coalesce(flagged, false) THEN 'review'
                     ELSE 'approve' END,
                CASE WHEN o_decision IS NOT NULL THEN 'decided by a person: ' || o_reason
+                    WHEN va_units IS NOT NULL THEN {verify_reasons}
                     ELSE concat_ws(' | ',
                         CASE WHEN n_answers = 0 THEN 'no answer could be mapped to a task' END,
                         CASE WHEN n_answers > 0 AND n_rejected >= {config.assignment_reject_share} * n_answers
@@ -995,7 +1049,7 @@ def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: 
                         CASE WHEN quarantine IS NOT NULL THEN 'quarantined: ' || quarantine END,
                         CASE WHEN flagged THEN 'worker flagged: ' || flag_reasons END)
                END,
-               n_answers, n_rejected, n_review, o_decision IS NOT NULL
+               coalesce(va_units, n_answers), n_rejected, n_review, o_decision IS NOT NULL
         FROM r"""
     )
     # Answers follow a rejected assignment; a person's approval approves what no rule rejected.

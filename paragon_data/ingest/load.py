@@ -21,6 +21,10 @@ One transaction per file, on the rows ``parse.stage_file`` staged and typed (scr
    HIT's units in ``hit_units``). What cannot be mapped goes to ``ingest_quarantine`` with the
    reason and the file line; quarantined answers are mapped again whenever their file is ingested
    again.
+4. **verifications**: a row of a verify batch (``hit_batches.kind = 'verify'``) has no pairs but
+   one unit per ``verify_units`` row of its HIT (``click_x_k``, ``click_y_k``, ``verdict_k``,
+   ``reason_k``, ``seconds_k``): ``paragon_data.verification`` scores each click and stores it in
+   ``verifications``, bad units in ``ingest_quarantine``, in the same transaction.
 
 Any error rolls the whole file back. Source and channel: ``simulated`` for rows annotated
 ``paragon:simulated:`` or from ``SIM`` workers; otherwise ``human``, channel ``serve`` for
@@ -40,7 +44,7 @@ from typing import Iterable
 
 import duckdb
 
-from paragon_data import scratch
+from paragon_data import scratch, verification
 from paragon_data.ingest.mturk_values import sql_fast_time, sql_macros
 from paragon_data.ingest.parse import ROW, STAGE, IngestError, StagedFile, stage_file, stage_line_numbers
 from paragon_data.ingest.sources import store_source
@@ -75,6 +79,8 @@ class FileSummary:
     answers: int = 0  # answers of this file's assignments now in the answers table
     answers_new: int = 0
     quarantined: int = 0  # quarantine entries for this file's rows
+    verifications: int = 0  # verify units of this file's assignments now in the verifications table
+    verifications_new: int = 0
     unparsed_values: int = 0  # non-empty times/rewards/rates that did not parse (kept raw)
     stored_path: str = ""  # the workspace's byte-for-byte copy of the file
     seconds: float = 0.0
@@ -119,6 +125,7 @@ def ingest_file(con: duckdb.DuckDBPyConnection, path: Path, root: Path) -> FileS
             stored = pool.submit(store_source, root, staged.name, staged.sha256, staged.data)
             positions = _build_rows(con, staged, set(staged.columns))
             _check_repeats(con, staged)
+            verification.stage_verify_rows(con)
             _build_pairs(con, positions)
             stored_path = stored.result()
         con.execute("BEGIN TRANSACTION")
@@ -129,7 +136,7 @@ def ingest_file(con: duckdb.DuckDBPyConnection, path: Path, root: Path) -> FileS
             con.execute("ROLLBACK")
             raise
     finally:
-        scratch.drop(con, STAGE, "ingest_rows", "ingest_pairs", "ingest_current")
+        scratch.drop(con, STAGE, "ingest_rows", "ingest_pairs", "ingest_current", "ingest_verify_rows")
         for table in (
             "ingest_mapped",
             "ingest_old_quarantine",
@@ -160,7 +167,8 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path,
     scratch.keep(
         con,
         "ingest_current",
-        f"""SELECT c.*, a.first_ingested_at AS _first_ingested_at, b.batch_id, coalesce(b.n_pairs, 0) AS n_pairs,
+        f"""SELECT c.*, a.first_ingested_at AS _first_ingested_at, coalesce(b.batch_id, vr.batch_id) AS batch_id,
+                   coalesce(b.n_pairs, vr.n_units, 0) AS n_pairs,
                    CASE WHEN a.assignment_id IS NULL THEN 'new'
                         WHEN a.version_hash = c._version THEN 'unchanged'
                         WHEN c._version IN (SELECT version_hash FROM assignment_history h
@@ -171,7 +179,8 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path,
                   WHERE _row_number IN {_last_rows("assignment_id")}) c  -- the pairs stay in ingest_rows
             LEFT JOIN assignments a USING (assignment_id)
             LEFT JOIN (SELECT _row_number, min(batch_id) AS batch_id, count(*) FILTER (WHERE position > 0) AS n_pairs
-                       FROM ingest_pairs GROUP BY 1) b USING (_row_number)""",
+                       FROM ingest_pairs GROUP BY 1) b USING (_row_number)
+            LEFT JOIN ingest_verify_rows vr USING (_row_number)""",
     )
     outcomes = dict(con.execute("SELECT _outcome, count(*) FROM ingest_current GROUP BY 1").fetchall())
     summary.assignments_new = outcomes.get("new", 0)
@@ -259,6 +268,13 @@ def _load_staged(con: duckdb.DuckDBPyConnection, staged: StagedFile, root: Path,
         """SELECT count(*) FROM ingest_pairs p LEFT JOIN ingest_current c USING (_row_number)
            WHERE p.reason IS NOT NULL AND (p.assignment_id IS NULL OR c._outcome IS NOT NULL)"""
     ).fetchone()[0]
+    if con.execute("SELECT count(*) FROM ingest_verify_rows").fetchone()[0]:
+        stage_line_numbers(con, staged, "ingest_lines")
+        verified = verification.load_verifications(
+            con, staged.columns, staged.sha256, now, line_numbers="ingest_lines", old_quarantine="ingest_old_quarantine"
+        )
+        summary.verifications, summary.verifications_new = verified.verifications, verified.verifications_new
+        summary.quarantined += verified.quarantined
 
     path = staged.path
     con.execute(
@@ -585,5 +601,6 @@ def _build_pairs(con: duckdb.DuckDBPyConnection, positions: list[int]) -> None:
                         WHEN _task_answers_invalid THEN 'Answer.taskAnswers is not valid JSON'
                         ELSE 'no paragon answer fields (task_id_k / instruction_k): not a paragon HIT' END
             FROM ingest_rows
-            WHERE assignment_id IS NULL OR _task_answers_invalid OR _n_given = 0""",
+            WHERE assignment_id IS NULL OR _task_answers_invalid
+               OR (_n_given = 0 AND _row_number NOT IN (SELECT _row_number FROM ingest_verify_rows))""",
     )

@@ -47,3 +47,14 @@ CREATE TABLE IF NOT EXISTS verifications (
     row_number        INTEGER NOT NULL,
     ingested_at       TIMESTAMP NOT NULL
 );
+
+-- QC's worker statistics of the verification round (docs/qc.md): a verifier's units and verify
+-- gold record, a writer's instructions verified and followed (NULL in rows of earlier runs).
+ALTER TABLE qc_workers ADD COLUMN IF NOT EXISTS n_verifications INTEGER;       -- verify units answered (self-verifications aside)
+ALTER TABLE qc_workers ADD COLUMN IF NOT EXISTS verify_median_seconds DOUBLE;  -- per verify unit
+ALTER TABLE qc_workers ADD COLUMN IF NOT EXISTS n_verify_gold INTEGER;         -- verify gold units placed or "cannot follow"
+ALTER TABLE qc_workers ADD COLUMN IF NOT EXISTS n_verify_gold_passed INTEGER;  -- ... placed where the program holds
+ALTER TABLE qc_workers ADD COLUMN IF NOT EXISTS verify_gold_agreement DOUBLE;
+ALTER TABLE qc_workers ADD COLUMN IF NOT EXISTS n_verified INTEGER;            -- verifications of this writer's instructions
+ALTER TABLE qc_workers ADD COLUMN IF NOT EXISTS n_followed INTEGER;            -- ... that succeeded
+ALTER TABLE qc_workers ADD COLUMN IF NOT EXISTS followed_rate DOUBLE;

@@ -1,0 +1,223 @@
+"""The verification round: clicks to table metres, scoring with ambiguity, ingest of verify rows."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from paragon_data.camera import TABLE_TOP_Z, Camera, sample_camera
+from paragon_data.ingest.load import ingest_file
+from paragon_data.programs import Clause, Program
+from paragon_data.relations import Frame, Layout
+from paragon_data.scenes import WORKSPACE_BOUNDS
+from paragon_data.verification import TaskGeometry, click_to_table, load_geometry, score_click
+from tests.paragon_data.ingest.helpers import good_assignments, results_csv, seed_workspace, task_id, write
+from tests.paragon_data.verify_factory import (
+    CAMERA,
+    VBATCH,
+    Verifier,
+    add_scenes,
+    add_verify_batch,
+    clicks,
+    placed,
+    verify_csv,
+)
+
+
+def test_a_click_maps_back_to_the_table_point_the_camera_projected() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        camera = sample_camera(rng, 640, 480, jitter_m=0.05, jitter_deg=8.0)
+        points = np.column_stack([rng.uniform(-0.4, 0.4, 20), rng.uniform(-0.27, 0.3, 20), np.full(20, TABLE_TOP_Z)])
+        for point, (u, v) in zip(points, camera.project(points)):
+            assert np.abs(click_to_table(camera, u, v) - point[:2]).max() < 1e-6
+
+
+def test_a_click_above_the_horizon_is_not_on_the_table() -> None:
+    geometry = _geometry([(0.0, 0.1)], [("left", (0,))], target_radius=0.04)
+    score = score_click(geometry, 320.0, 0.0)  # the top row looks past the table's plane
+    assert click_to_table(CAMERA, 320.0, 0.0) is None or not score.on_table
+    assert not score.success
+
+
+@pytest.mark.slow
+def test_the_true_placement_of_a_generated_scene_scores_success(generated) -> None:
+    workspace, _ = generated
+    with workspace.connect(read_only=True) as con:
+        rows = con.execute("SELECT task_id, after_x, after_y FROM tasks ORDER BY task_id LIMIT 20").fetchall()
+        geometry = load_geometry(con, [r[0] for r in rows])
+    assert len(geometry) == len(rows)
+    for task, x, y in rows:
+        g = geometry[task]
+        (u, v), = g.camera.project(np.array([[x, y, TABLE_TOP_Z]]))
+        assert 0 <= u <= g.camera.width and 0 <= v <= g.camera.height
+        score = score_click(g, u, v)
+        assert abs(score.table_x - x) < 1e-6 and abs(score.table_y - y) < 1e-6
+        assert score.success and score.on_table, task
+
+
+def _geometry(refs: list[tuple[float, float]], clauses: list[tuple[str, tuple[int, ...]]], target_radius: float):
+    """Object 0 is the target (at the front); ``refs`` are objects 1..; each clause names its
+    candidates for one reference slot (the first candidate is the chosen ref)."""
+    centres = np.array([(0.0, -0.2), *refs])
+    frame = Frame.from_camera(CAMERA.eye, CAMERA.target, CAMERA.up)
+    layout = Layout(centres=centres, radii=np.full(len(centres), target_radius), frame=frame, bounds=WORKSPACE_BOUNDS)
+    program = Program(
+        target=0, clauses=tuple(Clause(rel, (cands[0] + 1,), (tuple(c + 1 for c in cands),)) for rel, cands in clauses)
+    )
+    return TaskGeometry(program, layout, CAMERA)
+
+
+def _pixel(x: float, y: float) -> tuple[float, float]:
+    (u, v), = CAMERA.project(np.array([[x, y, TABLE_TOP_Z]]))
+    return float(u), float(v)
+
+
+def test_an_ambiguous_reference_holds_for_any_object_it_matches() -> None:
+    # Two identical bowls at x = -0.25 and x = +0.25; "left of the bowl" holds left of either.
+    refs = [(-0.25, 0.1), (0.25, 0.1)]
+    ambiguous = _geometry(refs, [("left", (0, 1))], target_radius=0.04)
+    only_first = _geometry(refs, [("left", (0,))], target_radius=0.04)
+    between_them = _pixel(0.1, 0.1)  # left of the right bowl, right of the left one
+    assert score_click(ambiguous, *between_them).success
+    assert not score_click(only_first, *between_them).success
+    assert score_click(only_first, *_pixel(-0.38, 0.1)).success
+    assert not score_click(ambiguous, *_pixel(0.38, 0.1)).success  # right of both bowls
+
+
+def test_success_needs_every_clause() -> None:
+    geometry = _geometry([(0.0, 0.1)], [("left", (0,)), ("near", (0,))], target_radius=0.04)
+    assert score_click(geometry, *_pixel(-0.13, 0.1)).success
+    assert not score_click(geometry, *_pixel(-0.38, 0.1)).success  # left, not near
+
+
+# --- ingest ----------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def vws(make_workspace, tmp_path):
+    """Write answers by W1 and W2 (tasks 0-11), scenes, and a verify batch of two HITs:
+    HIT 1 = W1's answers A0001-1 (task 0), A0001-2 (task 1), gold task 2;
+    HIT 2 = W2's answers A1001-1 (task 0), A1002-1 (task 3), gold task 4."""
+    ws = make_workspace()
+    seed_workspace(ws)
+    add_scenes(ws)
+    with ws.connect() as con:
+        ingest_file(con, write(tmp_path / "write.csv", results_csv(good_assignments())), root=ws.root)
+    add_verify_batch(ws, [[("A0001-1", 0), ("A0001-2", 1), (None, 2)], [("A1001-1", 0), ("A1002-1", 3), (None, 4)]])
+    return ws
+
+
+def _ingest(ws, tmp_path, verifiers, name="v.csv", flatten=False):
+    with ws.connect() as con:
+        return ingest_file(con, write(tmp_path / name, verify_csv(verifiers, flatten=flatten)), root=ws.root)
+
+
+def _rows(ws):
+    with ws.connect(read_only=True) as con:
+        return {
+            r[0]: r[1:]
+            for r in con.execute(
+                """SELECT verification_id, task_id, answer_id, gold, worker_id, verdict, reason, click_u, click_v,
+                          table_x, table_y, on_table, success, self_verification, seconds, source, channel,
+                          row_number, ingested_at
+                   FROM verifications"""
+            ).fetchall()
+        }
+
+
+def _quarantine(ws):
+    with ws.connect(read_only=True) as con:
+        return {
+            (r[0], r[1]): r[2:]
+            for r in con.execute(
+                "SELECT quarantine_key, position, task_id, reason, line_number FROM ingest_quarantine"
+            ).fetchall()
+        }
+
+
+@pytest.mark.parametrize("flatten", [False, True])
+def test_verify_rows_are_scored_and_stored_with_provenance(vws, tmp_path, flatten) -> None:
+    good0, bad0 = clicks(vws, 0)
+    good2, _ = clicks(vws, 2)
+    summary = _ingest(
+        vws,
+        tmp_path,
+        [
+            Verifier("V1", "W3", 1, [placed(good0), {"verdict": "cannot_follow", "reason": "<b>which</b> duck?",
+                                                     "seconds": 20}, placed(good2)]),
+            Verifier("V2", "W4", 1, [placed(bad0), {"verdict": "several_fit", "seconds": 9}, placed(good2)]),
+        ],  # fmt: skip
+        flatten=flatten,
+    )
+    assert summary.quarantined == 0, _quarantine(vws)
+    assert summary.verifications == 6 and summary.verifications_new == 6
+    rows = _rows(vws)
+    task, answer, gold, worker, verdict, reason, u, v, x, y, on_table, success, own, seconds, source, channel, row, _ = (
+        rows["V1-1"]
+    )
+    assert (task, answer, gold, worker, verdict, own, source, channel, row) == (
+        task_id(0), "A0001-1", False, "W3", "placed", False, "human", "serve", 1
+    )  # fmt: skip
+    assert (u, v) == good0 and success and on_table and seconds == 12.0
+    assert abs(np.subtract(CAMERA.project(np.array([[x, y, TABLE_TOP_Z]]))[0], good0)).max() < 1e-6
+    assert rows["V2-1"][11] is False  # placed where the program does not hold
+    assert rows["V1-2"][4:6] == ("cannot_follow", "<b>which</b> duck?") and rows["V1-2"][6] is None
+    assert rows["V1-2"][11] is None  # success is NULL unless placed
+    assert rows["V1-3"][2] is True and rows["V1-3"][1] is None  # gold: no answer
+    with vws.connect(read_only=True) as con:
+        batch, n_pairs = con.execute("SELECT batch_id, n_pairs FROM assignments WHERE assignment_id = 'V1'").fetchone()
+    assert (batch, n_pairs) == (VBATCH, 3)
+
+
+def test_bad_units_are_quarantined_with_the_reason_and_line(vws, tmp_path) -> None:
+    good0, _ = clicks(vws, 0)
+    summary = _ingest(
+        vws,
+        tmp_path,
+        [
+            Verifier("V1", "W3", 1, [placed((700.0, 20.0)), {"verdict": "maybe"}, {"verdict": "placed"}]),
+            Verifier("V2", "W4", 1, [placed(good0), {"click_x": "abc", "click_y": "3", "verdict": "placed"},
+                                     {"verdict": ""}]),
+        ],  # fmt: skip
+    )
+    assert summary.quarantined == 5 and summary.verifications == 1
+    q = _quarantine(vws)
+    assert q[("V1", 1)] == (task_id(0), "unit 1: click (700, 20) lies outside the 640x480 before image", 2)
+    assert q[("V1", 2)][1] == "unit 2: verdict_2 is 'maybe', not one of placed, cannot_follow, several_fit"
+    assert q[("V1", 3)][1] == "unit 3: verdict placed but no click (click_x_3, click_y_3 empty)"
+    assert q[("V2", 2)][1] == "unit 2: click ('abc', '3') is not a number" and q[("V2", 2)][2] == 3
+    assert q[("V2", 3)][1].startswith("unit 3: verdict_3 is empty")
+    assert "no paragon answer fields" not in str(q)
+
+
+def test_reingest_is_idempotent_and_a_new_version_updates(vws, tmp_path) -> None:
+    good0, bad0 = clicks(vws, 0)
+    first = [Verifier("V1", "W3", 1, [placed(bad0), {"verdict": "several_fit"}, {"verdict": "maybe"}])]
+    _ingest(vws, tmp_path, first)
+    before, quarantined = _rows(vws), _quarantine(vws)
+    again = _ingest(vws, tmp_path, first)
+    assert again.verifications == 2 and again.verifications_new == 0 and again.quarantined == 1
+    assert _rows(vws) == before and _quarantine(vws) == quarantined
+    changed = [Verifier("V1", "W3", 1, [placed(good0), {"verdict": "several_fit"}, {"verdict": "placed",
+                                                                                    "click_x": 5, "click_y": 400}],
+                        status="Approved")]  # fmt: skip
+    update = _ingest(vws, tmp_path, changed, name="v2.csv")
+    rows = _rows(vws)
+    assert update.verifications == 3 and update.verifications_new == 1 and update.quarantined == 0
+    assert rows["V1-1"][11] is True and rows["V1-1"][-1] == before["V1-1"][-1]  # first ingested_at kept
+    assert _quarantine(vws) == {}
+
+
+def test_a_verifier_who_wrote_the_instruction_is_marked(vws, tmp_path) -> None:
+    good0, _ = clicks(vws, 0)
+    _ingest(vws, tmp_path, [Verifier("V1", "W1", 1, [placed(good0), {"verdict": "cannot_follow"}, placed(good0)])])
+    rows = _rows(vws)
+    assert rows["V1-1"][12] is True and rows["V1-2"][12] is True  # W1 wrote A0001-1 and A0001-2
+    assert rows["V1-3"][12] is False  # the gold unit has no author
+
+
+def test_an_unknown_hit_of_a_verify_batch_is_quarantined(vws, tmp_path) -> None:
+    summary = _ingest(vws, tmp_path, [Verifier("V9", "W3", 7, [{"verdict": "several_fit"}])])
+    assert summary.quarantined == 1
+    assert _quarantine(vws)[("V9", 0)][1] == f"HIT {VBATCH}-h0007 is not a HIT of verify batch {VBATCH} (verify_units)"
