@@ -196,6 +196,16 @@ def qc(
             highlight=False,
             soft_wrap=True,
         )
+    v = result.verification
+    if v.get("verifications"):
+        console.print(
+            f"  verification: {v['verifications']} verifications in {v['verify_assignments']} verify assignments "
+            f"({v['self_verifications']} by the instruction's author, not counted); {v['instructions_verified']} "
+            f"instructions verified: {v['instructions_followed']} followed by most verifiers, "
+            f"{v['instructions_unfollowable']} no one could follow",
+            highlight=False,
+            soft_wrap=True,
+        )
     if result.flags:
         console.print("  failures per rule: " + ", ".join(f"{k} {v}" for k, v in sorted(result.flags.items())))
 

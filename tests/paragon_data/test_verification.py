@@ -1,17 +1,20 @@
-"""The verification round: clicks to table metres, scoring with ambiguity, ingest of verify rows."""
+"""The verification round: clicks to table metres, scoring with ambiguity, ingest of verify rows, QC."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from paragon_data.camera import TABLE_TOP_Z, Camera, sample_camera
+from paragon_data.camera import TABLE_TOP_Z, sample_camera
+from paragon_data.config import QCConfig
+from paragon_data.feedback import NOT_FOLLOWED
 from paragon_data.ingest.load import ingest_file
 from paragon_data.programs import Clause, Program
+from paragon_data.qc import run_qc
 from paragon_data.relations import Frame, Layout
 from paragon_data.scenes import WORKSPACE_BOUNDS
 from paragon_data.verification import TaskGeometry, click_to_table, load_geometry, score_click
-from tests.paragon_data.ingest.helpers import good_assignments, results_csv, seed_workspace, task_id, write
+from tests.paragon_data.ingest.helpers import Assignment, good_assignments, results_csv, seed_workspace, task_id, write
 from tests.paragon_data.verify_factory import (
     CAMERA,
     VBATCH,
@@ -221,3 +224,107 @@ def test_an_unknown_hit_of_a_verify_batch_is_quarantined(vws, tmp_path) -> None:
     summary = _ingest(vws, tmp_path, [Verifier("V9", "W3", 7, [{"verdict": "several_fit"}])])
     assert summary.quarantined == 1
     assert _quarantine(vws)[("V9", 0)][1] == f"HIT {VBATCH}-h0007 is not a HIT of verify batch {VBATCH} (verify_units)"
+
+
+# --- QC --------------------------------------------------------------------------------------
+
+WRITES = [
+    Assignment("A1", "W1", 1, [(0, "Put the red mug to the left of the blue bowl.", 20.0),
+                               (1, "Put the yellow duck next to the white plate.", 20.0),
+                               (2, "Move block behind.", 20.0)]),  # too_short: a wording rule
+    Assignment("A2", "W1", 2, [(3, "Put the brown teddy bear in front of the orange box.", 20.0),
+                               (4, "Move block 6 so it sits behind block 13.", 20.0),  # off_topic: stays
+                               (5, "Put the orange cone between the white mugs.", 20.0)]),
+    Assignment("A3", "W2", 1, [(0, "Place the red mug to the left of the blue bowl.", 21.0),
+                               (1, "Place the yellow duck next to the white plate.", 21.0),
+                               (2, "Put the green block behind the silver can.", 21.0)]),
+]  # fmt: skip
+
+
+@pytest.fixture
+def qws(make_workspace, tmp_path):
+    """The writes above; a verify batch: HIT 1 = A1-3, A3-3 (task 2), A2-2 (task 4), gold task 3;
+    HITs 2-5 = gold task 3 alone."""
+    ws = make_workspace()
+    seed_workspace(ws)
+    add_scenes(ws)
+    with ws.connect() as con:
+        ingest_file(con, write(tmp_path / "write.csv", results_csv(WRITES)), root=ws.root)
+    add_verify_batch(ws, [[("A1-3", 2), ("A3-3", 2), ("A2-2", 4), (None, 3)]] + [[(None, 3)]] * 4)
+    return ws
+
+
+def _verifiers(ws) -> list[Verifier]:
+    (g2, b2), (g3, b3), (g4, _) = clicks(ws, 2), clicks(ws, 3), clicks(ws, 4)
+    cannot = {"verdict": "cannot_follow", "reason": "which can?", "seconds": 15}
+    out = [
+        Verifier("V3", "W3", 1, [placed(g2), cannot, placed(g4), placed(g3)]),
+        Verifier("V4", "W4", 1, [placed(g2), placed(b2), placed(g4), placed(g3)]),
+        Verifier("V5", "W5", 1, [placed(g2), placed(b2), placed(g4), placed(b3)]),
+        Verifier("V6", "W6", 1, [placed(g2), cannot, placed(g4), placed(b3)]),  # one gold missed
+        Verifier("V7", "W7", 1, [placed(g2), placed(b2), placed(g4), placed(g3)]),
+    ]
+    return out + [Verifier(f"V5-{h}", "W5", h, [placed(b3)]) for h in range(2, 6)]  # W5 misses every gold
+
+
+def _answer_decisions(ws):
+    with ws.connect(read_only=True) as con:
+        return {r[0]: r[1:] for r in con.execute("SELECT answer_id, decision, reasons FROM qc_answer_decisions").fetchall()}
+
+
+def test_qc_without_verification_decides_by_the_rules(qws) -> None:
+    result = run_qc(qws, QCConfig())
+    decisions = _answer_decisions(qws)
+    assert decisions["A1-3"][0] == "reject" and "too short" in decisions["A1-3"][1]
+    assert decisions["A3-3"] == ("approve", "")
+    assert result.verification["verifications"] == 0
+
+
+def test_qc_with_verification(qws, tmp_path) -> None:
+    with qws.connect() as con:
+        ingest_file(con, write(tmp_path / "v.csv", verify_csv(_verifiers(qws), units=4)), root=qws.root)
+    result = run_qc(qws, QCConfig())
+    decisions = _answer_decisions(qws)
+    assert decisions["A1-3"] == ("approve", "")  # followed by 5 of 5: the wording rule is waived
+    assert decisions["A2-2"][0] == "reject" and "off-topic" in decisions["A2-2"][1].lower()
+    assert decisions["A3-3"][0] == "review"
+    assert f"{NOT_FOLLOWED} (5 of 5 verifiers failed)" in decisions["A3-3"][1]
+    assert decisions["A3-1"][0] == "review"  # W2's instructions are seldom followed: flagged
+    assert result.verification == {
+        "verifications": 24, "self_verifications": 0, "verify_assignments": 9, "instructions_verified": 3,
+        "instructions_followed": 2, "instructions_unfollowable": 1,
+    }  # fmt: skip
+    with qws.connect(read_only=True) as con:
+        flags = dict(con.execute("SELECT answer_id, rule FROM qc_flags WHERE rule = 'not_followed'").fetchall())
+        workers = {
+            r[0]: r[1:]
+            for r in con.execute(
+                """SELECT worker_id, flagged, flag_reasons, n_verifications, n_verify_gold, n_verify_gold_passed,
+                          n_verified, n_followed FROM qc_workers"""
+            ).fetchall()
+        }
+        verdicts = {r[0]: r[1:] for r in con.execute("SELECT assignment_id, decision, reasons FROM qc_decisions").fetchall()}
+    assert flags == {"A3-3": "not_followed"}
+    flagged, reasons, *counts = workers["W2"]
+    assert flagged and "instructions followed: 0 of 5 verifications" in reasons and counts == [0, 0, 0, 5, 0]
+    assert workers["W1"][0] is False and workers["W1"][-2:] == (10, 10)
+    flagged, reasons, *counts = workers["W5"]
+    assert flagged and "verify gold: 0 of 5 units placed right" in reasons and counts == [8, 5, 0, 0, 0]
+    assert workers["W6"][0] is False and workers["W6"][3:5] == (1, 0)
+    assert verdicts["V3"][0] == "approve" and verdicts["V4"][0] == "approve"
+    assert verdicts["V5"][0] == "reject" and verdicts["V5-2"][0] == "reject"  # strong evidence
+    assert verdicts["V6"] == ("review", "1 gold unit(s) placed where the program does not hold")  # one miss: review
+
+
+def test_a_self_verification_never_counts(qws, tmp_path) -> None:
+    (g2, _), (g3, _), (g4, _) = clicks(qws, 2), clicks(qws, 3), clicks(qws, 4)
+    both = [Verifier(f"S{w}", w, 1, [placed(g2), placed(g2), placed(g4), placed(g3)]) for w in ("W1", "W3")]
+    with qws.connect() as con:
+        ingest_file(con, write(tmp_path / "v.csv", verify_csv(both, units=4)), root=qws.root)
+    result = run_qc(qws, QCConfig())
+    decisions = _answer_decisions(qws)
+    assert decisions["A1-3"][0] == "reject"  # one counted verifier: too few to waive the rule
+    assert result.verification["self_verifications"] == 2  # W1 wrote A1-3 and A2-2
+    with qws.connect(read_only=True) as con:
+        decision, reasons = con.execute("SELECT decision, reasons FROM qc_decisions WHERE assignment_id = 'SW1'").fetchone()
+    assert decision == "review" and "verified own instruction at unit(s) 1, 3 (not counted)" in reasons
