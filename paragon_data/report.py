@@ -49,7 +49,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from paragon_data import __version__
+from paragon_data import __version__, verification
 from paragon_data.charts import Bar, Series, bar_chart, line_chart
 from paragon_data.workspace import Workspace, atomic_write_text, table_exists
 
@@ -808,6 +808,58 @@ def gallery(workspace: Workspace, evals: Sequence[EvalRef], chosen: EvalRef, siz
 
 
 # --------------------------------------------------------------------------------------------
+# The human ceiling: people placing the object from the instruction (the verification round)
+
+HUMAN_CEILING_SEED = 0  # seeds the bootstrap over tasks of the human row
+UNFOLLOWED_SHOWN = 12  # instructions people could not follow, listed in the gallery
+
+
+def _verifiers_label(sources: set[str]) -> str:
+    """Who placed the objects: a row the simulated crowd filled is never called human."""
+    if sources == {"human"}:
+        return "people (verification round)"
+    if sources == {"simulated"}:
+        return "simulated verifiers (no people)"
+    return "people and simulated verifiers"
+
+
+def human_row(con: Any, selection: dict[str, Any]) -> dict[str, Any] | None:
+    """The human ceiling of one data selection, in the cells of Table II: the share of
+    verifications that placed the object where the program holds (``verifications.success``;
+    "cannot follow" and "several fit" count as not followed), per category and ambiguity, each
+    with a 95% bootstrap interval over tasks (``paragon.evaluation.bootstrap_interval``, as the
+    model's). Collected selections read people's instructions of that human split, template
+    ones the verify gold units (the tasks' templated instructions) of that split. None when no
+    verification falls in the selection."""
+    from paragon.evaluation import bootstrap_interval
+
+    source = selection.get("source", "template")
+    writers = {"human": ("human",), "simulated": ("simulated",), "collected": ("human", "simulated")}.get(source)
+    rows = verification.human_success(con, selection.get("split"), writers)
+    if not rows:
+        return None
+    tasks = np.array([r[0] for r in rows])
+    success = np.array([r[4] for r in rows], float)
+    base = np.array(["single" if r[1] == "single" else ("comp*" if r[2] else "comp") for r in rows])
+    ambiguous = np.array([bool(r[3]) for r in rows])
+    rng = np.random.default_rng(HUMAN_CEILING_SEED)
+    groups = {"overall": np.ones(len(rows), bool)}
+    for c in CATEGORIES:
+        groups[c] = base == c
+        groups[f"{c}/unambiguous"] = (base == c) & ~ambiguous
+        groups[f"{c}/ambiguous"] = (base == c) & ambiguous
+    cells: dict[str, dict[str, Any] | None] = {}
+    for name, mask in groups.items():
+        if not mask.any():
+            cells[name] = None
+            continue
+        low, high = bootstrap_interval(success[mask], tasks[mask], rng)
+        cells[name] = {"success": float(success[mask].mean()), "n": int(mask.sum()), "ci": (low, high),
+                       "n_tasks": int(len(set(tasks[mask]))), "group": f"human:{name}"}  # fmt: skip
+    return {"label": _verifiers_label({r[5] for r in rows}), "cells": cells}
+
+
+# --------------------------------------------------------------------------------------------
 # Putting it together
 
 
@@ -858,8 +910,10 @@ def _short(relation: str) -> str:
     return f"{head[0]}-{tail}" if tail else relation
 
 
-def _selection_section(key: str, members: list[EvalRef], metrics: Sequence[Metric], index: dict) -> dict[str, Any]:
-    """Tables and charts of the evaluations of one data selection."""
+def _selection_section(
+    key: str, members: list[EvalRef], metrics: Sequence[Metric], index: dict, human: dict[str, Any] | None
+) -> dict[str, Any]:
+    """Tables and charts of the evaluations of one data selection, with its human row (``human_row``)."""
     ids = {ev.eval_id for ev in members}
     title = selection_title(members[0].selection, members[0].writers)
 
@@ -886,6 +940,7 @@ def _selection_section(key: str, members: list[EvalRef], metrics: Sequence[Metri
         "human_test": members[0].human_test,
         "members": members,
         "rows": rows,
+        "human": human,
         "category_chart": _bar_chart(f"success per category, {title}", members, index, categories),
         "relations": relations,
         "relation_rows": [
@@ -919,6 +974,10 @@ def gather(
         metrics = stored_metrics(con, evals) + derived_metrics(con, evals)
         training = training_runs_for(con, evals)
         data = data_summary(workspace, con)
+        humans = {ev.selection_key: human_row(con, ev.selection) for ev in evals}
+        unfollowed = verification.unfollowed_instructions(
+            con, workspace.config.qc.verify_min_verifications, UNFOLLOWED_SHOWN
+        )
     _crowd_scores(workspace, data)
     writers = {s["split"]: {"human": s["human"], "simulated": s["simulated"]} for s in data["splits"]}
     for ev in evals:
@@ -930,7 +989,7 @@ def gather(
         members = sorted(
             [ev for ev in evals if ev.selection_key == key], key=lambda ev: (ev.kind != "train", ev.created_at)
         )
-        selections.append(_selection_section(key, members, metrics, index))
+        selections.append(_selection_section(key, members, metrics, index, humans[key]))
 
     comparisons = []
     for ev in evals:
@@ -942,6 +1001,7 @@ def gather(
         parent = ([p for p in parents if p.checkpoint == ev.parent_checkpoint] or parents)[-1]
         groups = [("overall", "all", "overall")] + [("category", c, c) for c in CATEGORIES]
         cells = []
+        human = humans[ev.selection_key]
         for kind, name, title in groups:
             before, after = index.get((parent.eval_id, kind, name)), index.get((ev.eval_id, kind, name))
             cells.append(
@@ -950,10 +1010,17 @@ def gather(
                     "before": _cell(index, parent.eval_id, kind, name),
                     "after": _cell(index, ev.eval_id, kind, name),
                     "delta": None if before is None or after is None else after.success - before.success,
+                    "human": None if human is None else human["cells"][title],
                 }
             )
         comparisons.append(
-            {"selection": selection_title(ev.selection, ev.writers), "parent": parent, "finetuned": ev, "cells": cells}
+            {
+                "selection": selection_title(ev.selection, ev.writers),
+                "parent": parent,
+                "finetuned": ev,
+                "cells": cells,
+                "human_label": None if human is None else human["label"],
+            }
         )
 
     ablations = []
@@ -991,6 +1058,7 @@ def gather(
         "training": training,
         "loss_charts": loss_charts(training),
         "gallery": cards,
+        "unfollowed": unfollowed,
         "data": data,
         "notes": notes,
     }
@@ -1052,6 +1120,12 @@ def to_json(report: dict[str, Any]) -> dict[str, Any]:
         ],
         "training_runs": report["training"],
         "gallery": gallery_data,
+        "human_ceiling": [
+            {"selection": sel["key"], "label": sel["human"]["label"], "groups": sel["human"]["cells"]}
+            for sel in report["selections"]
+            if sel["human"] is not None
+        ],
+        "unfollowed": report["unfollowed"],
         "data": report["data"],
         "notes": report["notes"],
     }

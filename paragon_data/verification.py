@@ -513,25 +513,29 @@ def verification_counts(con: duckdb.DuckDBPyConnection) -> dict[str, int]:
 # What reports read
 
 
-def human_success(con: duckdb.DuckDBPyConnection, split: str | None, collected: bool) -> list[tuple]:
+def human_success(
+    con: duckdb.DuckDBPyConnection, split: str | None, writers: tuple[str, ...] | None
+) -> list[tuple]:
     """(task_id, category, comp_star, ambiguous, success 0/1, verifier source) of every counted
-    verification of one data selection: people's instructions (``collected``; their scenes in
-    the human split ``split``) or the tasks' own templated instructions (the gold units; tasks
-    of ``split``). ``cannot_follow`` and ``several_fit`` count as not followed."""
+    verification of one data selection: instructions collected from ``writers`` (answer sources:
+    ``human``, ``simulated``), their scenes in the human split ``split``; or, with ``writers``
+    None, the tasks' own templated instructions (the verify gold units) of tasks in ``split``.
+    ``cannot_follow`` and ``several_fit`` count as not followed; ``split`` None takes every one."""
     if not table_exists(con, "verifications"):
         return []
-    if collected:
-        where = "NOT v.gold AND NOT v.self_verification"
-        split_of = "(SELECT split FROM human_split_scenes h WHERE h.scene_id = t.scene_id)"
+    if writers is not None:
+        where = "NOT v.gold AND NOT v.self_verification AND list_contains(?::VARCHAR[], a.source)"
+        split_of = "(SELECT h.split FROM human_split_scenes h WHERE h.scene_id = t.scene_id)"
+        params: list[Any] = [list(writers)]
     else:
-        where, split_of = "v.gold", "t.split"
+        where, split_of, params = "v.gold", "t.split", []
     return con.execute(
         f"""SELECT v.task_id, t.category, t.comp_star, t.ambiguous, CAST(coalesce(v.success, false) AS INTEGER),
                    v.source
-            FROM verifications v JOIN tasks t USING (task_id)
-            WHERE {where} AND (? IS NULL OR {split_of} = ?)
+            FROM verifications v JOIN tasks t USING (task_id) LEFT JOIN answers a USING (answer_id)
+            WHERE {where} AND (?::VARCHAR IS NULL OR {split_of} = ?)
             ORDER BY v.verification_id""",
-        [split, split],
+        [*params, split, split],
     ).fetchall()
 
 

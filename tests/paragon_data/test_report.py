@@ -296,3 +296,44 @@ def test_an_evaluation_with_inference_overrides_shows_them(
     write_report(ws, [result.eval_id], out, gallery_size=1)
     html = out.read_text(encoding="utf-8")
     assert result.eval_id in html and "<small>eval_particles=12</small>" in html
+
+
+def test_without_verifications_the_human_row_says_it_is_empty(report) -> None:
+    html = report.html.read_text(encoding="utf-8")
+    assert report.data["human_ceiling"] == [] and report.data["unfollowed"] == []
+    assert "No human row: no verifications" in html and 'class="human-row"' not in html
+
+
+def test_the_human_ceiling_beside_the_model_and_what_people_could_not_follow(
+    runs: tuple[str, str], tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    ws = copy_demo(tmp_path_factory.getbasetemp(), tmp_path_factory.mktemp("human") / "ws")
+    with ws.connect() as con:
+        picked = con.execute(
+            "SELECT answer_id, task_id FROM collected_instructions WHERE split = 'test' ORDER BY 1 LIMIT 6"
+        ).fetchall()
+        con.execute("UPDATE answers SET text = ? WHERE answer_id = ?", [HOSTILE, picked[0][0]])
+        for i, (answer, task) in enumerate(picked):
+            for k, worker in enumerate(("SIMV1", "SIMV2"), start=1):
+                followed = i >= 2  # the first two instructions: nobody could follow them
+                verdict = "placed" if followed or k == 1 else "cannot_follow"
+                con.execute(
+                    """INSERT INTO verifications VALUES (?, ?, 'h', 'b0000beef', ?, ?, ?, false, ?, ?, ?, 1, 2, 0, 0,
+                           true, ?, false, 10, 'simulated', 'simulated', 'sha', 1, TIMESTAMP '2026-01-01')""",
+                    [f"{worker}-{i}-{k}", f"{worker}-{i}", k, task, answer, worker, verdict,
+                     "<i>no idea</i>" if not followed else None, None if verdict != "placed" else followed],
+                )  # fmt: skip
+    paths = write_report(ws, list(runs), tmp_path_factory.mktemp("human-out") / "report.html", gallery_size=2)
+    (ceiling,) = [h for h in paths.data["human_ceiling"] if h["selection"] == "collected/test"]
+    assert ceiling["label"] == "simulated verifiers (no people)"
+    overall = ceiling["groups"]["overall"]
+    assert overall["n"] == 12 and overall["success"] == pytest.approx(8 / 12)
+    assert overall["ci"][0] <= overall["success"] <= overall["ci"][1]
+    categories = [ceiling["groups"][c] for c in ("single", "comp", "comp*") if ceiling["groups"][c]]
+    assert sum(c["n"] for c in categories) == 12
+    assert [u["answer_id"] for u in paths.data["unfollowed"]] == sorted(a for a, _ in picked[:2])
+    html = paths.html.read_text(encoding="utf-8")
+    assert 'class="human-row"' in html and "human ceiling: simulated verifiers (no people)" in html
+    assert f'data-group="human:overall">{100 * 8 / 12:.1f}' in html
+    assert "<i>no idea</i>" not in html and "&lt;i&gt;no idea&lt;/i&gt;" in html
+    assert "<script>window.pwned" not in html
