@@ -52,6 +52,7 @@ from paragon_data.workspace import table_exists
 __all__ = [
     "VERDICTS",
     "WAIVABLE_RULES",
+    "NOT_FOLLOWED_RULE",
     "TaskGeometry",
     "ClickScore",
     "click_to_table",
@@ -87,6 +88,9 @@ WAIVABLE_RULES: tuple[str, ...] = (
     "gold_unread",
     "model_check",
 )
+
+# The review-level flag of an instruction no verifier could follow (``waived_failures_sql``).
+NOT_FOLLOWED_RULE = "not_followed"
 
 # Temporary tables ``prepare_qc`` makes (QC drops them after its run).
 QC_TABLES = ("qc_verify_instructions", "qc_verify_workers", "qc_verify_assignments")
@@ -254,9 +258,10 @@ def _unit_row(
         given = f"'{verdict}'" if verdict else "empty"
         return None, f"unit {k}: verdict_{k} is {given}, not one of {', '.join(VERDICTS)}"
     seconds = _number(fields.get(f"seconds_{k}"))
+    reason = fields.get(f"reason_{k}")
     row: dict[str, Any] = dict(
         verdict=verdict,
-        reason=fields.get(f"reason_{k}") if fields.get(f"reason_{k}") not in (None, "") else None,
+        reason=None if reason is None or reason == "" else str(reason),
         click_u=None, click_v=None, table_x=None, table_y=None, on_table=None, success=None,
         seconds=None if seconds is None or math.isnan(seconds) else seconds,
     )  # fmt: skip
@@ -459,7 +464,7 @@ def waived_failures_sql(failures: str, rules_kept: tuple[str, ...] | None = None
     return (
         f"(CASE WHEN coalesce(v.v_majority, false) "
         f"THEN list_filter({failures}, lambda f: NOT list_contains({waivable}, f.rule)) ELSE {failures} END"
-        f" || CASE WHEN coalesce(v.v_unfollowable, false) THEN [{{'rule': 'not_followed', 'action': 'review', "
+        f" || CASE WHEN coalesce(v.v_unfollowable, false) THEN [{{'rule': '{NOT_FOLLOWED_RULE}', 'action': 'review', "
         f"'reason': '{reason} (' || v.v_failed || ' of ' || v.v_n || ' verifiers failed)'}}] ELSE [] END)"
     )
 

@@ -17,6 +17,7 @@ from paragon_data.feedback import (
     worker_message,
 )
 from paragon_data.qc import run_qc
+from paragon_data.verification import NOT_FOLLOWED_RULE
 from tests.paragon_data.ingest.helpers import Assignment, seed_workspace
 from tests.paragon_data.test_qc import CASES, load
 
@@ -28,7 +29,7 @@ INTERNAL = re.compile(
 
 
 def test_every_qc_rule_has_its_own_sentence_free_of_internal_terms() -> None:
-    rules = [*QC_RULES, "model_check"]
+    rules = [*QC_RULES, "model_check", NOT_FOLLOWED_RULE]
     assert set(RULE_SENTENCES) == set(rules)
     for rule in rules:
         sentence = RULE_SENTENCES[rule]

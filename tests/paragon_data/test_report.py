@@ -332,6 +332,8 @@ def test_the_human_ceiling_beside_the_model_and_what_people_could_not_follow(
     categories = [ceiling["groups"][c] for c in ("single", "comp", "comp*") if ceiling["groups"][c]]
     assert sum(c["n"] for c in categories) == 12
     assert [u["answer_id"] for u in paths.data["unfollowed"]] == sorted(a for a, _ in picked[:2])
+    (comparison,) = [c for c in paths.data["finetune_vs_not"] if c["selection"].startswith("simulated-crowd test")]
+    assert comparison["groups"][0]["human"]["success"] == pytest.approx(8 / 12)
     html = paths.html.read_text(encoding="utf-8")
     assert 'class="human-row"' in html and "human ceiling: simulated verifiers (no people)" in html
     assert f'data-group="human:overall">{100 * 8 / 12:.1f}' in html

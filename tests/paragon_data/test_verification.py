@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from paragon_data.camera import TABLE_TOP_Z, sample_camera
+from paragon_data.cli import app
 from paragon_data.config import QCConfig
 from paragon_data.feedback import NOT_FOLLOWED
 from paragon_data.ingest.load import ingest_file
@@ -328,3 +332,8 @@ def test_a_self_verification_never_counts(qws, tmp_path) -> None:
     with qws.connect(read_only=True) as con:
         decision, reasons = con.execute("SELECT decision, reasons FROM qc_decisions WHERE assignment_id = 'SW1'").fetchone()
     assert decision == "review" and "verified own instruction at unit(s) 1, 3 (not counted)" in reasons
+    printed = CliRunner().invoke(app, ["qc", "-w", str(qws.root)])
+    assert printed.exit_code == 0, printed.output
+    assert "verification: 8 verifications in 2 verify assignments (2 by the instruction's author" in printed.output
+    as_json = CliRunner().invoke(app, ["qc", "-w", str(qws.root), "--json"])
+    assert json.loads(as_json.output)["verification"]["self_verifications"] == 2
