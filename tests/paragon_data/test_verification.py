@@ -40,6 +40,23 @@ def test_a_click_maps_back_to_the_table_point_the_camera_projected() -> None:
             assert np.abs(click_to_table(camera, u, v) - point[:2]).max() < 1e-6
 
 
+def test_a_click_maps_back_to_the_point_pybullet_projects() -> None:
+    """The simulator's own matrices (those it renders the before image with) put a table point at
+    a pixel; the click there maps back to the point."""
+    import pybullet as p
+
+    camera = sample_camera(np.random.default_rng(3), 640, 480, jitter_m=0.05, jitter_deg=8.0)
+    view = np.array(p.computeViewMatrix(camera.eye, camera.target, camera.up)).reshape(4, 4).T
+    projection = np.array(
+        p.computeProjectionMatrixFOV(camera.fov_deg, camera.width / camera.height, camera.near, camera.far)
+    ).reshape(4, 4).T
+    for x, y in [(0.0, 0.0), (-0.3, 0.2), (0.35, -0.2), (0.1, 0.28)]:
+        clip = projection @ view @ np.array([x, y, TABLE_TOP_Z, 1.0])
+        ndc = clip[:3] / clip[3]
+        u, v = (ndc[0] + 1) / 2 * camera.width, (1 - ndc[1]) / 2 * camera.height
+        assert np.abs(click_to_table(camera, u, v) - (x, y)).max() < 1e-6
+
+
 def test_a_click_above_the_horizon_is_not_on_the_table() -> None:
     geometry = _geometry([(0.0, 0.1)], [("left", (0,))], target_radius=0.04)
     score = score_click(geometry, 320.0, 0.0)  # the top row looks past the table's plane
