@@ -45,6 +45,7 @@ import pyarrow as pa
 from paragon_data import scratch
 from paragon_data.camera import Camera
 from paragon_data.feedback import NOT_FOLLOWED
+from paragon_data.ingest.parse import ROW, STAGE
 from paragon_data.programs import Program, holds
 from paragon_data.relations import Frame, Layout
 from paragon_data.workspace import table_exists
@@ -230,7 +231,7 @@ def _answer_fields(con: duckdb.DuckDBPyConnection, columns: list[str], row_numbe
         return {n: {} for n in row_numbers}
     select = ", ".join('"' + c.replace('"', '""') + '"' for c in answer_cols)
     rows = con.execute(
-        f"SELECT _stage_row, {select} FROM ingest_stage WHERE _stage_row IN (SELECT unnest(?::INTEGER[]))",
+        f"SELECT {ROW}, {select} FROM {STAGE} WHERE {ROW} IN (SELECT unnest(?::INTEGER[]))",
         [row_numbers],
     ).fetchall()
     out: dict[int, dict] = {}
@@ -249,13 +250,19 @@ def _answer_fields(con: duckdb.DuckDBPyConnection, columns: list[str], row_numbe
     return out
 
 
+def _shown(value: Any, most: int = 40) -> str:
+    """A worker's value quoted for a quarantine reason, cut to ``most`` characters."""
+    text = str(value)
+    return repr(text if len(text) <= most else text[:most] + "...")
+
+
 def _unit_row(
     fields: dict, k: int, unit: _Unit, geometry: TaskGeometry | None
 ) -> tuple[dict[str, Any] | None, str | None]:
     """(the verification's scored columns, None) or (None, why unit k is quarantined)."""
     verdict = str(fields.get(f"verdict_{k}") or "").strip()
     if verdict not in VERDICTS:
-        given = f"'{verdict}'" if verdict else "empty"
+        given = _shown(verdict) if verdict else "empty"
         return None, f"unit {k}: verdict_{k} is {given}, not one of {', '.join(VERDICTS)}"
     seconds = _number(fields.get(f"seconds_{k}"))
     reason = fields.get(f"reason_{k}")
@@ -271,7 +278,8 @@ def _unit_row(
     if u is None or v is None:
         return None, f"unit {k}: verdict placed but no click (click_x_{k}, click_y_{k} empty)"
     if math.isnan(u) or math.isnan(v):
-        return None, f"unit {k}: click ({fields.get(f'click_x_{k}')!r}, {fields.get(f'click_y_{k}')!r}) is not a number"
+        shown = f"{_shown(fields.get(f'click_x_{k}'))}, {_shown(fields.get(f'click_y_{k}'))}"
+        return None, f"unit {k}: click ({shown}) is not a number"
     if geometry is None:
         return None, f"unit {k}: task {unit.task_id} has no scene to score the click against"
     width, height = geometry.camera.width, geometry.camera.height
