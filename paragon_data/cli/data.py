@@ -60,7 +60,9 @@ def ingest(
                 f"{escape(s.file)}: {s.rows} rows; assignments {s.assignments_new} new, {s.assignments_updated} "
                 f"updated, {s.assignments_unchanged} unchanged"
                 + (f", {s.assignments_stale} stale (older status kept in history)" if s.assignments_stale else "")
-                + f"; {s.answers_new} new answers ({s.answers} in all); {s.quarantined} quarantined; "
+                + f"; {s.answers_new} new answers ({s.answers} in all)"
+                + (f"; {s.verifications_new} new verifications ({s.verifications} in all)" if s.verifications else "")
+                + f"; {s.quarantined} quarantined; "
                 f"kept as {escape(s.stored_path)}; {s.seconds:.2f} s",
                 highlight=False,
             )

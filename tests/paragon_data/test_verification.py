@@ -233,6 +233,15 @@ def test_reingest_is_idempotent_and_a_new_version_updates(vws, tmp_path) -> None
     assert _quarantine(vws) == {}
 
 
+def test_cli_ingest_counts_the_verifications(vws, tmp_path) -> None:
+    good0, _ = clicks(vws, 0)
+    path = write(tmp_path / "v.csv", verify_csv([Verifier("V1", "W3", 1, [placed(good0), {"verdict": "maybe"},
+                                                                           {"verdict": "several_fit"}])]))  # fmt: skip
+    result = CliRunner().invoke(app, ["ingest", "-w", str(vws.root), str(path)])
+    assert result.exit_code == 0, result.output
+    assert "0 new answers (0 in all); 2 new verifications (2 in all); 1 quarantined" in result.output
+
+
 def test_a_verifier_who_wrote_the_instruction_is_marked(vws, tmp_path) -> None:
     good0, _ = clicks(vws, 0)
     _ingest(vws, tmp_path, [Verifier("V1", "W1", 1, [placed(good0), {"verdict": "cannot_follow"}, placed(good0)])])
