@@ -970,8 +970,9 @@ def _workers(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int) -> N
                           || '%) = ' || round(p_unfollowed, 3) END], lambda x: x IS NOT NULL) AS why
             FROM s
         )
-        SELECT worker_id, {run_id} AS run_id, source, n_assignments, n_answers, n_failed, failure_rate, median_seconds,
-               n_gold, n_gold_passed, gold_agreement, len(why) > 0 AS flagged, array_to_string(why, '; ') AS flag_reasons,
+        SELECT worker_id, {run_id} AS run_id, source, n_assignments, n_answers, n_failed, failure_rate,
+               median_seconds, n_gold, n_gold_passed, gold_agreement, len(why) > 0 AS flagged,
+               array_to_string(why, '; ') AS flag_reasons,
                n_verifications, verify_median_seconds, n_verify_gold, n_verify_gold_passed, verify_gold_agreement,
                n_verified, n_followed, followed_rate
         FROM r"""
@@ -1009,7 +1010,9 @@ def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: 
         " | ",
         "decision <> 'approve'",
     )
-    verify_decision, verify_reasons = verification.assignment_decision_sql(config.worker_min_gold, config.worker_confidence)
+    verify_decision, verify_reasons = verification.assignment_decision_sql(
+        config.worker_min_gold, config.worker_confidence
+    )
     con.execute(
         f"""INSERT INTO qc_decisions
         WITH d AS (
@@ -1025,7 +1028,8 @@ def _decide(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int, now: 
         ), r AS (
             SELECT s.assignment_id, coalesce(d.n_answers, 0) AS n_answers, coalesce(d.n_rejected, 0) AS n_rejected,
                    coalesce(d.n_review, 0) AS n_review, d.reasons, q.reasons AS quarantine, w.flagged, w.flag_reasons,
-                   o.decision AS o_decision, o.reason AS o_reason, va.* EXCLUDE (assignment_id), e.vg_passed, e.vg_missed, e.p_misplacing
+                   o.decision AS o_decision, o.reason AS o_reason, va.* EXCLUDE (assignment_id),
+                   e.vg_passed, e.vg_missed, e.p_misplacing
             FROM assignments s LEFT JOIN d USING (assignment_id) LEFT JOIN q USING (assignment_id)
             LEFT JOIN qc_workers w ON w.worker_id = s.worker_id
             LEFT JOIN qc_overrides o USING (assignment_id)

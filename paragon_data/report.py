@@ -24,7 +24,8 @@ each as mean ± sample std over the evaluation's repeats; per-relation success; 
 the number of objects and against the instruction's length in words (from ``predictions``
 joined with ``scenes`` and the instructions, grouped per repeat, then mean ± std over repeats);
 the human ceiling beside the model in Tables II and III (verifiers' placements scored against the
-program, ``human_row``); the loss curves (``training_log``); a gallery of the best and worst tasks of one evaluation (the
+program, ``human_row``); the loss curves (``training_log``); a gallery of the best and worst
+tasks of one evaluation (the
 before image with repeat 0's particles, dot size growing with weight, green where every
 relation of the program holds, the true placement as a white ring; the instruction; the words the soft
 parser attended to, from ``prediction_attention``) with the instructions people could not follow;
@@ -1105,8 +1106,13 @@ def to_json(report: dict[str, Any]) -> dict[str, Any]:
                 "parent_eval": c["parent"].eval_id,
                 "finetuned_eval": c["finetuned"].eval_id,
                 "groups": [
-                    {"group": x["group"], "before": cells(x["before"]), "after": cells(x["after"]), "delta": x["delta"],
-                     "human": x["human"]}
+                    {
+                        "group": x["group"],
+                        "before": cells(x["before"]),
+                        "after": cells(x["after"]),
+                        "delta": x["delta"],
+                        "human": x["human"],
+                    }
                     for x in c["cells"]
                 ],
             }

@@ -301,7 +301,8 @@ _COLUMNS = (
 _TYPES = {
     "position": pa.int32(), "gold": pa.bool_(), "click_u": pa.float64(), "click_v": pa.float64(),
     "table_x": pa.float64(), "table_y": pa.float64(), "on_table": pa.bool_(), "success": pa.bool_(),
-    "self_verification": pa.bool_(), "seconds": pa.float64(), "row_number": pa.int32(), "ingested_at": pa.timestamp("us"),
+    "self_verification": pa.bool_(), "seconds": pa.float64(), "row_number": pa.int32(),
+    "ingested_at": pa.timestamp("us"),
 }  # fmt: skip
 
 
@@ -334,7 +335,8 @@ def load_verifications(
     assignments = [r[3] for r in rows]
     first_seen = dict(
         con.execute(
-            "SELECT verification_id, ingested_at FROM verifications WHERE assignment_id IN (SELECT unnest(?::VARCHAR[]))",
+            "SELECT verification_id, ingested_at FROM verifications "
+            "WHERE assignment_id IN (SELECT unnest(?::VARCHAR[]))",
             [assignments],
         ).fetchall()
     )
@@ -354,7 +356,9 @@ def load_verifications(
     for number, batch, hit, assignment, worker, source, channel in rows:
         hit_units = units.get(hit or "", {})
         if not hit_units:
-            quarantine.append((assignment, 0, None, f"HIT {hit} is not a HIT of verify batch {batch} (verify_units)", number))
+            quarantine.append(
+                (assignment, 0, None, f"HIT {hit} is not a HIT of verify batch {batch} (verify_units)", number)
+            )
             continue
         for k, unit in sorted(hit_units.items()):
             row, why = _unit_row(fields_of.get(number, {}), k, unit, geometry.get(unit.task_id))
@@ -399,6 +403,7 @@ def load_verifications(
 # --------------------------------------------------------------------------------------------
 # What QC reads
 
+
 # A verification that failed: a placement where the program does not hold, or "cannot follow".
 # "several places fit" is neither a success nor a failure of the instruction: it says it is vague.
 def _failed(alias: str = "") -> str:
@@ -424,8 +429,10 @@ def prepare_qc(con: duckdb.DuckDBPyConnection, min_verifications: int) -> None:
         f"""CREATE OR REPLACE TEMP TABLE qc_verify_instructions AS
             SELECT answer_id, count(*) AS v_n, count(*) FILTER (WHERE success) AS v_followed,
                    count(*) FILTER (WHERE {_failed()}) AS v_failed,
-                   count(*) >= {int(min_verifications)} AND 2 * count(*) FILTER (WHERE success) > count(*) AS v_majority,
-                   count(*) >= {int(min_verifications)} AND count(*) FILTER (WHERE {_failed()}) = count(*) AS v_unfollowable
+                   count(*) >= {int(min_verifications)} AND 2 * count(*) FILTER (WHERE success) > count(*)
+                       AS v_majority,
+                   count(*) >= {int(min_verifications)} AND count(*) FILTER (WHERE {_failed()}) = count(*)
+                       AS v_unfollowable
             FROM verifications WHERE NOT gold AND NOT self_verification AND answer_id IS NOT NULL
             GROUP BY 1"""
     )
@@ -453,7 +460,7 @@ def prepare_qc(con: duckdb.DuckDBPyConnection, min_verifications: int) -> None:
     con.execute(
         f"""CREATE OR REPLACE TEMP TABLE qc_verify_assignments AS
             SELECT s.assignment_id, count(v.verification_id) AS va_units,
-                   count(*) FILTER (WHERE v.gold AND {_failed('v')})
+                   count(*) FILTER (WHERE v.gold AND {_failed("v")})
                        AS va_gold_failed,
                    list(v.position ORDER BY v.position) FILTER (WHERE v.self_verification) AS va_self
             FROM assignments s JOIN hit_batches b ON b.batch_id = s.batch_id AND b.kind = 'verify'
@@ -498,7 +505,8 @@ def assignment_decision_sql(min_gold: int, confidence: float) -> tuple[str, str]
     reasons = (
         "concat_ws(' | ', "
         "CASE WHEN va_units = 0 THEN 'no unit could be stored' END, "
-        "CASE WHEN va_gold_failed > 0 THEN va_gold_failed || ' gold unit(s) placed where the program does not hold' END, "
+        "CASE WHEN va_gold_failed > 0 "
+        "THEN va_gold_failed || ' gold unit(s) placed where the program does not hold' END, "
         "CASE WHEN len(coalesce(va_self, [])) > 0 THEN 'verified own instruction at unit(s) ' "
         "|| array_to_string(va_self, ', ') || ' (not counted)' END, "
         "CASE WHEN quarantine IS NOT NULL THEN 'quarantined: ' || quarantine END, "
@@ -526,9 +534,7 @@ def verification_counts(con: duckdb.DuckDBPyConnection) -> dict[str, int]:
 # What reports read
 
 
-def human_success(
-    con: duckdb.DuckDBPyConnection, split: str | None, writers: tuple[str, ...] | None
-) -> list[tuple]:
+def human_success(con: duckdb.DuckDBPyConnection, split: str | None, writers: tuple[str, ...] | None) -> list[tuple]:
     """(task_id, category, comp_star, ambiguous, success 0/1, verifier source) of every counted
     verification of one data selection: instructions collected from ``writers`` (answer sources:
     ``human``, ``simulated``), their scenes in the human split ``split``; or, with ``writers``
@@ -552,9 +558,7 @@ def human_success(
     ).fetchall()
 
 
-def unfollowed_instructions(
-    con: duckdb.DuckDBPyConnection, min_verifications: int, limit: int
-) -> list[dict[str, Any]]:
+def unfollowed_instructions(con: duckdb.DuckDBPyConnection, min_verifications: int, limit: int) -> list[dict[str, Any]]:
     """Instructions no counted verifier could follow (at least ``min_verifications`` tried, every
     one failed: QC's ``not_followed``), with
     the verifiers' verdicts and reasons as written (untrusted text: escape it where shown)."""
@@ -566,7 +570,7 @@ def unfollowed_instructions(
             FROM verifications v JOIN answers a USING (answer_id)
             WHERE NOT v.gold AND NOT v.self_verification
             GROUP BY ALL
-            HAVING count(*) >= ? AND count(*) FILTER (WHERE {_failed('v')}) = count(*)
+            HAVING count(*) >= ? AND count(*) FILTER (WHERE {_failed("v")}) = count(*)
             ORDER BY a.answer_id LIMIT ?""",
         [min_verifications, limit],
     ).fetchall()

@@ -47,9 +47,11 @@ def test_a_click_maps_back_to_the_point_pybullet_projects() -> None:
 
     camera = sample_camera(np.random.default_rng(3), 640, 480, jitter_m=0.05, jitter_deg=8.0)
     view = np.array(p.computeViewMatrix(camera.eye, camera.target, camera.up)).reshape(4, 4).T
-    projection = np.array(
-        p.computeProjectionMatrixFOV(camera.fov_deg, camera.width / camera.height, camera.near, camera.far)
-    ).reshape(4, 4).T
+    projection = (
+        np.array(p.computeProjectionMatrixFOV(camera.fov_deg, camera.width / camera.height, camera.near, camera.far))
+        .reshape(4, 4)
+        .T
+    )
     for x, y in [(0.0, 0.0), (-0.3, 0.2), (0.35, -0.2), (0.1, 0.28)]:
         clip = projection @ view @ np.array([x, y, TABLE_TOP_Z, 1.0])
         ndc = clip[:3] / clip[3]
@@ -73,7 +75,7 @@ def test_the_true_placement_of_a_generated_scene_scores_success(generated) -> No
     assert len(geometry) == len(rows)
     for task, x, y in rows:
         g = geometry[task]
-        (u, v), = g.camera.project(np.array([[x, y, TABLE_TOP_Z]]))
+        ((u, v),) = g.camera.project(np.array([[x, y, TABLE_TOP_Z]]))
         assert 0 <= u <= g.camera.width and 0 <= v <= g.camera.height
         score = score_click(g, u, v)
         assert abs(score.table_x - x) < 1e-6 and abs(score.table_y - y) < 1e-6
@@ -93,7 +95,7 @@ def _geometry(refs: list[tuple[float, float]], clauses: list[tuple[str, tuple[in
 
 
 def _pixel(x: float, y: float) -> tuple[float, float]:
-    (u, v), = CAMERA.project(np.array([[x, y, TABLE_TOP_Z]]))
+    ((u, v),) = CAMERA.project(np.array([[x, y, TABLE_TOP_Z]]))
     return float(u), float(v)
 
 
@@ -168,8 +170,16 @@ def test_verify_rows_are_scored_and_stored_with_provenance(vws, tmp_path, flatte
         vws,
         tmp_path,
         [
-            Verifier("V1", "W3", 1, [placed(good0), {"verdict": "cannot_follow", "reason": "<b>which</b> duck?",
-                                                     "seconds": 20}, placed(good2)]),
+            Verifier(
+                "V1",
+                "W3",
+                1,
+                [
+                    placed(good0),
+                    {"verdict": "cannot_follow", "reason": "<b>which</b> duck?", "seconds": 20},
+                    placed(good2),
+                ],
+            ),
             Verifier("V2", "W4", 1, [placed(bad0), {"verdict": "several_fit", "seconds": 9}, placed(good2)]),
         ],  # fmt: skip
         flatten=flatten,
@@ -177,9 +187,26 @@ def test_verify_rows_are_scored_and_stored_with_provenance(vws, tmp_path, flatte
     assert summary.quarantined == 0, _quarantine(vws)
     assert summary.verifications == 6 and summary.verifications_new == 6
     rows = _rows(vws)
-    task, answer, gold, worker, verdict, reason, u, v, x, y, on_table, success, own, seconds, source, channel, row, _ = (
-        rows["V1-1"]
-    )
+    (
+        task,
+        answer,
+        gold,
+        worker,
+        verdict,
+        reason,
+        u,
+        v,
+        x,
+        y,
+        on_table,
+        success,
+        own,
+        seconds,
+        source,
+        channel,
+        row,
+        _,
+    ) = rows["V1-1"]
     assert (task, answer, gold, worker, verdict, own, source, channel, row) == (
         task_id(0), "A0001-1", False, "W3", "placed", False, "human", "serve", 1
     )  # fmt: skip
@@ -201,8 +228,9 @@ def test_bad_units_are_quarantined_with_the_reason_and_line(vws, tmp_path) -> No
         tmp_path,
         [
             Verifier("V1", "W3", 1, [placed((700.0, 20.0)), {"verdict": "maybe"}, {"verdict": "placed"}]),
-            Verifier("V2", "W4", 1, [placed(good0), {"click_x": "abc", "click_y": "3", "verdict": "placed"},
-                                     {"verdict": ""}]),
+            Verifier(
+                "V2", "W4", 1, [placed(good0), {"click_x": "abc", "click_y": "3", "verdict": "placed"}, {"verdict": ""}]
+            ),
         ],  # fmt: skip
     )
     assert summary.quarantined == 5 and summary.verifications == 1
@@ -299,7 +327,9 @@ def _verifiers(ws) -> list[Verifier]:
 
 def _answer_decisions(ws):
     with ws.connect(read_only=True) as con:
-        return {r[0]: r[1:] for r in con.execute("SELECT answer_id, decision, reasons FROM qc_answer_decisions").fetchall()}
+        return {
+            r[0]: r[1:] for r in con.execute("SELECT answer_id, decision, reasons FROM qc_answer_decisions").fetchall()
+        }
 
 
 def test_qc_without_verification_decides_by_the_rules(qws) -> None:
@@ -333,7 +363,9 @@ def test_qc_with_verification(qws, tmp_path) -> None:
                           n_verified, n_followed FROM qc_workers"""
             ).fetchall()
         }
-        verdicts = {r[0]: r[1:] for r in con.execute("SELECT assignment_id, decision, reasons FROM qc_decisions").fetchall()}
+        verdicts = {
+            r[0]: r[1:] for r in con.execute("SELECT assignment_id, decision, reasons FROM qc_decisions").fetchall()
+        }
     assert flags == {"A3-3": "not_followed"}
     flagged, reasons, *counts = workers["W2"]
     assert flagged and "instructions followed: 0 of 5 verifications" in reasons and counts == [0, 0, 0, 5, 0]
@@ -356,7 +388,9 @@ def test_a_self_verification_never_counts(qws, tmp_path) -> None:
     assert decisions["A1-3"][0] == "reject"  # one counted verifier: too few to waive the rule
     assert result.verification["self_verifications"] == 2  # W1 wrote A1-3 and A2-2
     with qws.connect(read_only=True) as con:
-        decision, reasons = con.execute("SELECT decision, reasons FROM qc_decisions WHERE assignment_id = 'SW1'").fetchone()
+        decision, reasons = con.execute(
+            "SELECT decision, reasons FROM qc_decisions WHERE assignment_id = 'SW1'"
+        ).fetchone()
     assert decision == "review" and "verified own instruction at unit(s) 1, 3 (not counted)" in reasons
     printed = CliRunner().invoke(app, ["qc", "-w", str(qws.root)])
     assert printed.exit_code == 0, printed.output
