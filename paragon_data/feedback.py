@@ -25,6 +25,7 @@ __all__ = [
     "RULE_SENTENCES",
     "GENERIC_SENTENCE",
     "NOT_FOLLOWED",
+    "VERIFY_SENTENCE",
     "rule_sentence",
     "worker_message",
     "cut_at_sentence",
@@ -36,6 +37,12 @@ MTURK_FEEDBACK_MAX = 1024  # characters of an MTurk RequesterFeedback
 
 OPENING = "Thank you for your work on this task."
 CLOSING = "If you think we made a mistake, please send us a message and we will look again."
+# A verify assignment (people place the object from an instruction) is judged by its placements,
+# not by rules on words: one sentence for all of it.
+VERIFY_SENTENCE = (
+    "Some of the places you chose did not fit their instructions; please read each instruction and click "
+    "where it says the object goes, or say that you cannot follow it."
+)
 NO_PAIR = (
     "Some of your descriptions did not follow the task's instructions; please read them again before the next task."
 )
@@ -173,5 +180,15 @@ def pair_failures(con: duckdb.DuckDBPyConnection, assignment_ids: Sequence[str])
 def assignment_messages(
     con: duckdb.DuckDBPyConnection, assignment_ids: Sequence[str], limit: int = MTURK_FEEDBACK_MAX
 ) -> dict[str, str]:
-    """The worker-facing message of each assignment, from the rules its pairs failed in the latest QC run."""
-    return {aid: worker_message(failures, limit) for aid, failures in pair_failures(con, assignment_ids).items()}
+    """The worker-facing message of each assignment, from the rules its pairs failed in the latest
+    QC run; a verify assignment's is ``VERIFY_SENTENCE``."""
+    verify = {
+        aid
+        for (aid,) in con.execute(
+            """SELECT a.assignment_id FROM assignments a JOIN hit_batches b ON b.batch_id = a.batch_id
+               WHERE b.kind = 'verify' AND a.assignment_id IN (SELECT unnest(?::VARCHAR[]))""",
+            [list(assignment_ids)],
+        ).fetchall()
+    }
+    messages = {aid: worker_message(failures, limit) for aid, failures in pair_failures(con, assignment_ids).items()}
+    return messages | {aid: cut_at_sentence(" ".join([OPENING, VERIFY_SENTENCE, CLOSING]), limit) for aid in verify}

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from paragon_data.camera import TABLE_TOP_Z, sample_camera
 from paragon_data.cli import app
 from paragon_data.config import QCConfig
-from paragon_data.feedback import NOT_FOLLOWED
+from paragon_data.feedback import NOT_FOLLOWED, VERIFY_SENTENCE, assignment_messages
 from paragon_data.ingest.load import ingest_file
 from paragon_data.programs import Clause, Program
 from paragon_data.qc import run_qc
@@ -19,6 +19,7 @@ from paragon_data.relations import Frame, Layout
 from paragon_data.scenes import WORKSPACE_BOUNDS
 from paragon_data.verification import TaskGeometry, click_to_table, load_geometry, score_click
 from tests.paragon_data.ingest.helpers import Assignment, good_assignments, results_csv, seed_workspace, task_id, write
+from tests.paragon_data.test_feedback import INTERNAL
 from tests.paragon_data.verify_factory import (
     CAMERA,
     VBATCH,
@@ -376,6 +377,10 @@ def test_qc_with_verification(qws, tmp_path) -> None:
     assert verdicts["V3"][0] == "approve" and verdicts["V4"][0] == "approve"
     assert verdicts["V5"][0] == "reject" and verdicts["V5-2"][0] == "reject"  # strong evidence
     assert verdicts["V6"] == ("review", "1 gold unit(s) placed where the program does not hold")  # one miss: review
+    with qws.connect(read_only=True) as con:
+        messages = assignment_messages(con, ["V5", "A1"])
+    assert VERIFY_SENTENCE in messages["V5"] and VERIFY_SENTENCE not in messages["A1"]
+    assert not INTERNAL.search(VERIFY_SENTENCE)  # a worker never reads QC's terms
 
 
 def test_a_self_verification_never_counts(qws, tmp_path) -> None:
