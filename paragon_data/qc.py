@@ -306,7 +306,7 @@ def run_qc(
         try:
             # The rules work on temporary and scratch tables only; the transaction covers what is stored.
             _prepare(con, config, examples, targets, model_scores, semantic)
-            verification.prepare_qc(con, config.verify_min_verifications)
+            verification.prepare_qc(con, config.verify_min_verifications, _unreliable_verifier(config))
             verified = verification.verification_counts(con)
             _evaluate(con, config)
             _failures(con, config, rules, with_model)
@@ -866,6 +866,19 @@ def beta_below(threshold: float, successes: int, failures: int) -> float:
     ]
     top = max(terms)
     return min(1.0, math.exp(top) * sum(math.exp(t - top) for t in terms))
+
+
+def _unreliable_verifier(config: QCConfig) -> Callable[[int, int], bool]:
+    """Whether a verifier's verify gold record (placed right, placed wrong) flags them: the test
+    ``_workers`` applies, so a flagged verifier's placements count for no instruction."""
+
+    def unreliable(passed: int, missed: int) -> bool:
+        return (
+            passed + missed >= config.worker_min_gold
+            and beta_below(config.worker_min_gold_agreement, passed, missed) > config.worker_confidence
+        )
+
+    return unreliable
 
 
 def _worker_evidence(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:

@@ -36,7 +36,7 @@ import json
 import math
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any
+from typing import Any, Callable
 
 import duckdb
 import numpy as np
@@ -412,19 +412,33 @@ def _failed(alias: str = "") -> str:
     return f"({a}verdict = 'cannot_follow' OR ({a}verdict = 'placed' AND NOT {a}success))"
 
 
-def prepare_qc(con: duckdb.DuckDBPyConnection, min_verifications: int) -> None:
-    """The temporary tables ``QC_TABLES`` of the stored verifications (self-verifications never count).
+def prepare_qc(con: duckdb.DuckDBPyConnection, min_verifications: int, unreliable: Callable[[int, int], bool]) -> None:
+    """The temporary tables ``QC_TABLES`` of the stored verifications. Self-verifications never
+    count; nor, for instructions and writers, do verifiers whose verify gold record
+    ``unreliable(placed right, placed wrong)`` judges unreliable (QC's posterior test): a
+    verifier who misplaces gold units would make good instructions look unfollowable.
 
-    * ``qc_verify_instructions``: per verified instruction (answer_id), ``v_n`` verifications,
-      ``v_followed`` successes, ``v_failed`` failures; ``v_majority`` when at least
+    * ``qc_verify_instructions``: per verified instruction (answer_id), ``v_n`` counted
+      verifications, ``v_followed`` successes, ``v_failed`` failures; ``v_majority`` when at least
       ``min_verifications`` verified it and more than half followed it; ``v_unfollowable`` when at
       least ``min_verifications`` verified it and every one failed.
     * ``qc_verify_workers``: per worker, as a verifier (verify assignments, verifications, gold
       units placed right ``vg_passed`` and wrong ``vg_missed``, median seconds per unit) and as a
-      writer (``n_verified`` verifications of their instructions, ``n_followed`` successes).
+      writer (``n_verified`` counted verifications of their instructions, ``n_followed`` successes).
     * ``qc_verify_assignments``: per assignment of a verify batch, units stored, gold units
       failed and self-verified units (their positions).
     """
+    excluded = [
+        worker
+        for worker, passed, missed in con.execute(
+            f"""SELECT worker_id, count(*) FILTER (WHERE gold AND success), count(*) FILTER (WHERE gold AND {_failed()})
+                FROM verifications WHERE worker_id IS NOT NULL GROUP BY 1"""
+        ).fetchall()
+        if unreliable(passed, missed)
+    ]
+    counted = """(SELECT * FROM verifications
+                  WHERE NOT gold AND NOT self_verification AND answer_id IS NOT NULL
+                    AND coalesce(worker_id NOT IN (SELECT unnest(?::VARCHAR[])), true))"""
     con.execute(
         f"""CREATE OR REPLACE TEMP TABLE qc_verify_instructions AS
             SELECT answer_id, count(*) AS v_n, count(*) FILTER (WHERE success) AS v_followed,
@@ -433,8 +447,8 @@ def prepare_qc(con: duckdb.DuckDBPyConnection, min_verifications: int) -> None:
                        AS v_majority,
                    count(*) >= {int(min_verifications)} AND count(*) FILTER (WHERE {_failed()}) = count(*)
                        AS v_unfollowable
-            FROM verifications WHERE NOT gold AND NOT self_verification AND answer_id IS NOT NULL
-            GROUP BY 1"""
+            FROM {counted} GROUP BY 1""",
+        [excluded],
     )
     con.execute(
         f"""CREATE OR REPLACE TEMP TABLE qc_verify_workers AS
@@ -448,20 +462,20 @@ def prepare_qc(con: duckdb.DuckDBPyConnection, min_verifications: int) -> None:
             ), w AS (
                 SELECT a.worker_id, any_value(a.source) AS source, count(*) AS n_verified,
                        count(*) FILTER (WHERE v.success) AS n_followed
-                FROM verifications v JOIN answers a USING (answer_id)
-                WHERE NOT v.gold AND NOT v.self_verification AND a.worker_id IS NOT NULL GROUP BY 1
+                FROM {counted} v JOIN answers a USING (answer_id)
+                WHERE a.worker_id IS NOT NULL GROUP BY 1
             )
             SELECT worker_id, coalesce(v.source, w.source) AS source, coalesce(v_assignments, 0) AS v_assignments,
                    coalesce(n_verifications, 0) AS n_verifications, coalesce(vg_passed, 0) AS vg_passed,
                    coalesce(vg_missed, 0) AS vg_missed, v_median_seconds,
                    coalesce(n_verified, 0) AS n_verified, coalesce(n_followed, 0) AS n_followed
-            FROM v FULL JOIN w USING (worker_id)"""
+            FROM v FULL JOIN w USING (worker_id)""",
+        [excluded],
     )
     con.execute(
         f"""CREATE OR REPLACE TEMP TABLE qc_verify_assignments AS
             SELECT s.assignment_id, count(v.verification_id) AS va_units,
-                   count(*) FILTER (WHERE v.gold AND {_failed("v")})
-                       AS va_gold_failed,
+                   count(*) FILTER (WHERE v.gold AND {_failed("v")}) AS va_gold_failed,
                    list(v.position ORDER BY v.position) FILTER (WHERE v.self_verification) AS va_self
             FROM assignments s JOIN hit_batches b ON b.batch_id = s.batch_id AND b.kind = 'verify'
             LEFT JOIN verifications v USING (assignment_id)
@@ -469,7 +483,7 @@ def prepare_qc(con: duckdb.DuckDBPyConnection, min_verifications: int) -> None:
     )
 
 
-def waived_failures_sql(failures: str, rules_kept: tuple[str, ...] | None = None) -> str:
+def waived_failures_sql(failures: str) -> str:
     """SQL of an answer's failure list (``failures``, a list of ``{rule, action, reason}``) once
     its verifications are read (columns of ``qc_verify_instructions`` joined as ``v``): followed
     by a majority, the ``WAIVABLE_RULES`` failures are dropped; followed by nobody, a review-level

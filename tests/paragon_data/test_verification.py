@@ -322,6 +322,7 @@ def _verifiers(ws) -> list[Verifier]:
         Verifier("V5", "W5", 1, [placed(g2), placed(b2), placed(g4), placed(b3)]),
         Verifier("V6", "W6", 1, [placed(g2), cannot, placed(g4), placed(b3)]),  # one gold missed
         Verifier("V7", "W7", 1, [placed(g2), placed(b2), placed(g4), placed(g3)]),
+        Verifier("V8", "W8", 1, [placed(g2), placed(b2), placed(g4), placed(g3)]),
     ]
     return out + [Verifier(f"V5-{h}", "W5", h, [placed(b3)]) for h in range(2, 6)]  # W5 misses every gold
 
@@ -349,10 +350,11 @@ def test_qc_with_verification(qws, tmp_path) -> None:
     assert decisions["A1-3"] == ("approve", "")  # followed by 5 of 5: the wording rule is waived
     assert decisions["A2-2"][0] == "reject" and "off-topic" in decisions["A2-2"][1].lower()
     assert decisions["A3-3"][0] == "review"
+    # six verifiers failed it; W5, who misplaces every gold unit, does not count
     assert f"{NOT_FOLLOWED} (5 of 5 verifiers failed)" in decisions["A3-3"][1]
     assert decisions["A3-1"][0] == "review"  # W2's instructions are seldom followed: flagged
     assert result.verification == {
-        "verifications": 24, "self_verifications": 0, "verify_assignments": 9, "instructions_verified": 3,
+        "verifications": 28, "self_verifications": 0, "verify_assignments": 10, "instructions_verified": 3,
         "instructions_followed": 2, "instructions_unfollowable": 1,
     }  # fmt: skip
     with qws.connect(read_only=True) as con:
