@@ -58,6 +58,7 @@ __all__ = [
     "ClickScore",
     "click_to_table",
     "score_click",
+    "score_clicks",
     "load_geometry",
     "stage_verify_rows",
     "load_verifications",
@@ -132,13 +133,23 @@ def click_to_table(camera: Camera, u: float, v: float) -> np.ndarray | None:
 
 def score_click(geometry: TaskGeometry, u: float, v: float) -> ClickScore:
     """Score a click at pixel (u, v) of the task's before image (module doc)."""
-    point = click_to_table(geometry.camera, u, v)
-    if point is None:
+    if click_to_table(geometry.camera, u, v) is None:
         return ClickScore(None, None, False, False)
+    return score_clicks(geometry, np.array([[u, v]]))[0]
+
+
+def score_clicks(geometry: TaskGeometry, pixels: np.ndarray) -> list[ClickScore]:
+    """``score_click`` of every pixel ``(N, 2)`` of one task, in one pass over the camera and
+    the program."""
+    pixels = np.asarray(pixels, float).reshape(-1, 2)
+    try:
+        points = geometry.camera.pixel_to_table(pixels)[:, :2]  # (N, 2)
+    except ValueError:  # a ray misses the table plane: score each alone
+        return [score_click(geometry, u, v) for u, v in pixels]
     xmin, xmax, ymin, ymax = geometry.layout.bounds
-    inside = bool(xmin <= point[0] <= xmax and ymin <= point[1] <= ymax)
-    success = bool(holds(geometry.program, point[None], geometry.layout)[0])
-    return ClickScore(float(point[0]), float(point[1]), inside, success)
+    inside = (points[:, 0] >= xmin) & (points[:, 0] <= xmax) & (points[:, 1] >= ymin) & (points[:, 1] <= ymax)
+    success = holds(geometry.program, points, geometry.layout)
+    return [ClickScore(float(x), float(y), bool(i), bool(ok)) for (x, y), i, ok in zip(points, inside, success)]
 
 
 def load_geometry(con: duckdb.DuckDBPyConnection, task_ids: list[str]) -> dict[str, TaskGeometry]:
@@ -285,12 +296,20 @@ def _unit_row(
     width, height = geometry.camera.width, geometry.camera.height
     if not (0 <= u <= width and 0 <= v <= height):
         return None, f"unit {k}: click ({u:g}, {v:g}) lies outside the {width}x{height} before image"
-    score = score_click(geometry, u, v)
-    row.update(
-        click_u=u, click_v=v, table_x=score.table_x, table_y=score.table_y,
-        on_table=score.on_table, success=score.success,
-    )  # fmt: skip
+    row.update(click_u=u, click_v=v)  # scored with the task's other clicks (_score_rows)
     return row, None
+
+
+def _score_rows(rows: list[dict[str, Any]], geometry: dict[str, TaskGeometry]) -> None:
+    """Fill ``table_x``, ``table_y``, ``on_table`` and ``success`` of the placed rows, a task at a time."""
+    by_task: dict[str, list[dict[str, Any]]] = {}
+    for row in rows:
+        if row["click_u"] is not None:
+            by_task.setdefault(row["task_id"], []).append(row)
+    for task, placed in by_task.items():
+        pixels = np.array([(r["click_u"], r["click_v"]) for r in placed])
+        for row, score in zip(placed, score_clicks(geometry[task], pixels)):
+            row.update(table_x=score.table_x, table_y=score.table_y, on_table=score.on_table, success=score.success)
 
 
 _COLUMNS = (
@@ -374,6 +393,7 @@ def load_verifications(
                 ingested_at=first_seen.get(vid, now),
             )  # fmt: skip
             stored.append(row)
+    _score_rows(stored, geometry)
     if stored:
         table = pa.table({c: pa.array([r[c] for r in stored], type=_TYPES.get(c, pa.string())) for c in _COLUMNS})
         scratch.register(con, "ingest_verifications", table)

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from paragon_data.camera import TABLE_TOP_Z, sample_camera
+from paragon_data.camera import TABLE_TOP_Z, Camera, sample_camera
 from paragon_data.cli import app
 from paragon_data.config import QCConfig
 from paragon_data.feedback import NOT_FOLLOWED, VERIFY_SENTENCE, assignment_messages
@@ -17,7 +18,14 @@ from paragon_data.programs import Clause, Program
 from paragon_data.qc import run_qc
 from paragon_data.relations import Frame, Layout
 from paragon_data.scenes import WORKSPACE_BOUNDS
-from paragon_data.verification import TaskGeometry, click_to_table, load_geometry, score_click
+from paragon_data.verification import (
+    ClickScore,
+    TaskGeometry,
+    click_to_table,
+    load_geometry,
+    score_click,
+    score_clicks,
+)
 from tests.paragon_data.ingest.helpers import Assignment, good_assignments, results_csv, seed_workspace, task_id, write
 from tests.paragon_data.test_feedback import INTERNAL
 from tests.paragon_data.verify_factory import (
@@ -60,11 +68,22 @@ def test_a_click_maps_back_to_the_point_pybullet_projects() -> None:
         assert np.abs(click_to_table(camera, u, v) - (x, y)).max() < 1e-6
 
 
-def test_a_click_above_the_horizon_is_not_on_the_table() -> None:
-    geometry = _geometry([(0.0, 0.1)], [("left", (0,))], target_radius=0.04)
-    score = score_click(geometry, 320.0, 0.0)  # the top row looks past the table's plane
-    assert click_to_table(CAMERA, 320.0, 0.0) is None or not score.on_table
-    assert not score.success
+def test_a_click_above_the_horizon_scores_nothing_and_leaves_the_others_scored() -> None:
+    level = Camera(eye=(0.0, -0.62, 1.0), target=(0.0, 0.5, 1.0), up=(0.0, 0.0, 1.0), fov_deg=45.0, width=640,
+                   height=480)  # fmt: skip
+    geometry = replace(_geometry([(0.0, 0.1)], [("left", (0,))], target_radius=0.04), camera=level)
+    assert click_to_table(level, 320.0, 100.0) is None  # above the horizon, the image's middle row
+    sky, table = score_clicks(geometry, np.array([[320.0, 100.0], [300.0, 470.0]]))
+    assert sky == ClickScore(None, None, False, False)
+    assert table == score_click(geometry, 300.0, 470.0) and table.table_x is not None
+
+
+def test_clicks_scored_together_score_as_each_alone() -> None:
+    geometry = _geometry([(-0.25, 0.1), (0.25, 0.1)], [("left", (0, 1))], target_radius=0.04)
+    pixels = np.random.default_rng(1).uniform([0, 0], [640, 480], size=(50, 2))
+    together = score_clicks(geometry, pixels)
+    assert together == [score_click(geometry, u, v) for u, v in pixels]
+    assert any(s.success for s in together) and not all(s.success for s in together)
 
 
 @pytest.mark.slow
