@@ -70,6 +70,13 @@ probability of being below ``worker_min_gold_agreement`` (or above ``worker_max_
 exceeds ``worker_confidence``, and the reason states the counts and the probability.
 
 "Earlier" is by SubmitTime, then answer id: the first writer of a text is never the copier.
+
+The verification round (``paragon_data.verification``, docs/qc.md "How verification feeds QC"):
+an instruction most of its counted verifiers followed has its wording failures
+(``verification.WAIVABLE_RULES``) waived; one that every one of them failed gets the review-level
+``not_followed``; the worker evidence adds a verifier's verify gold record and how often a
+writer's instructions are followed; verify assignments are decided by
+``verification.assignment_decision_sql``.
 """
 
 from __future__ import annotations
