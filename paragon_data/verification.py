@@ -24,8 +24,8 @@ a click, a click outside the image or not a number) goes to ``ingest_quarantine`
 reason; a verifier who wrote the instruction (WorkerId = the unit's author) is stored with
 ``self_verification = true`` and never counted.
 
-**Summaries** (``prepare_qc``: temporary tables QC joins): per instruction, how many (non-self)
-verifiers followed it; per worker, their verify gold units and how often their own instructions
+**Summaries** (``prepare_qc``: temporary tables QC joins): per instruction, how many counted
+verifiers followed it (self-verifications and verifiers whose gold record flags them aside); per worker, their verify gold units and how often their own instructions
 were followed; per verify assignment, its failed gold units and self-verifications. The policy
 QC applies to them is stated here too (``WAIVABLE_RULES``, ``assignment_decision_sql``).
 """
@@ -540,7 +540,7 @@ def assignment_decision_sql(min_gold: int, confidence: float) -> tuple[str, str]
         "concat_ws(' | ', "
         "CASE WHEN va_units = 0 THEN 'no unit could be stored' END, "
         "CASE WHEN va_gold_failed > 0 "
-        "THEN va_gold_failed || ' gold unit(s) placed where the program does not hold' END, "
+        "THEN va_gold_failed || ' gold unit(s) not placed where the program holds' END, "
         "CASE WHEN len(coalesce(va_self, [])) > 0 THEN 'verified own instruction at unit(s) ' "
         "|| array_to_string(va_self, ', ') || ' (not counted)' END, "
         "CASE WHEN quarantine IS NOT NULL THEN 'quarantined: ' || quarantine END, "

@@ -397,7 +397,7 @@ def test_qc_with_verification(qws, tmp_path) -> None:
     assert workers["W6"][0] is False and workers["W6"][3:5] == (1, 0)
     assert verdicts["V3"][0] == "approve" and verdicts["V4"][0] == "approve"
     assert verdicts["V5"][0] == "reject" and verdicts["V5-2"][0] == "reject"  # strong evidence
-    assert verdicts["V6"] == ("review", "1 gold unit(s) placed where the program does not hold")  # one miss: review
+    assert verdicts["V6"] == ("review", "1 gold unit(s) not placed where the program holds")  # one miss: review
     with qws.connect(read_only=True) as con:
         messages = assignment_messages(con, ["V5", "A1"])
     assert VERIFY_SENTENCE in messages["V5"] and VERIFY_SENTENCE not in messages["A1"]
