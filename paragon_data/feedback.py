@@ -6,7 +6,8 @@ never see thresholds, which units were gold, the answer they were compared with,
 thresholds invite gaming, gold answers leak, and internal terms read as an accusation. So each QC
 rule name maps to a fixed sentence saying what to do differently, and a rule this module does not
 know (QC may add rules) gets a generic sentence. The rule names are ``paragon_data.config.QC_RULES``
-plus ``model_check`` (``qc --with-model``).
+plus ``model_check`` (``qc --with-model``) and ``not_followed`` (no verifier could follow the
+instruction, ``paragon_data.verification``).
 
 A message is built from whole sentences and cut to the platform's limit at a sentence boundary,
 never inside a word: MTurk's RequesterFeedback takes 1,024 characters.
@@ -23,6 +24,8 @@ __all__ = [
     "MTURK_FEEDBACK_MAX",
     "RULE_SENTENCES",
     "GENERIC_SENTENCE",
+    "NOT_FOLLOWED",
+    "VERIFY_SENTENCE",
     "rule_sentence",
     "worker_message",
     "cut_at_sentence",
@@ -34,6 +37,12 @@ MTURK_FEEDBACK_MAX = 1024  # characters of an MTurk RequesterFeedback
 
 OPENING = "Thank you for your work on this task."
 CLOSING = "If you think we made a mistake, please send us a message and we will look again."
+# A verify assignment (people place the object from an instruction) is judged by its placements,
+# not by rules on words: one sentence for all of it.
+VERIFY_SENTENCE = (
+    "Some of the places you chose did not fit their instructions; please read each instruction and click "
+    "where it says the object goes, or say that you cannot follow it."
+)
 NO_PAIR = (
     "Some of your descriptions did not follow the task's instructions; please read them again before the next task."
 )
@@ -80,7 +89,13 @@ RULE_SENTENCES: Mapping[str, str] = {
     "model_check": (
         "the description may not match where the object ended up; please check its new place in the second picture."
     ),
+    "not_followed": (
+        "other people could not place the object from the description; please say clearly which object to move "
+        "and where it goes."
+    ),
 }
+# QC's reason (for the requester) when no verifier could follow an instruction (rule ``not_followed``).
+NOT_FOLLOWED = "people could not follow it"
 GENERIC_SENTENCE = (
     "the description did not follow the task's instructions; please read them again and say which "
     "object moved and where."
@@ -165,5 +180,15 @@ def pair_failures(con: duckdb.DuckDBPyConnection, assignment_ids: Sequence[str])
 def assignment_messages(
     con: duckdb.DuckDBPyConnection, assignment_ids: Sequence[str], limit: int = MTURK_FEEDBACK_MAX
 ) -> dict[str, str]:
-    """The worker-facing message of each assignment, from the rules its pairs failed in the latest QC run."""
-    return {aid: worker_message(failures, limit) for aid, failures in pair_failures(con, assignment_ids).items()}
+    """The worker-facing message of each assignment, from the rules its pairs failed in the latest
+    QC run; a verify assignment's is ``VERIFY_SENTENCE``."""
+    verify = {
+        aid
+        for (aid,) in con.execute(
+            """SELECT a.assignment_id FROM assignments a JOIN hit_batches b ON b.batch_id = a.batch_id
+               WHERE b.kind = 'verify' AND a.assignment_id IN (SELECT unnest(?::VARCHAR[]))""",
+            [list(assignment_ids)],
+        ).fetchall()
+    }
+    messages = {aid: worker_message(failures, limit) for aid, failures in pair_failures(con, assignment_ids).items()}
+    return messages | {aid: cut_at_sentence(" ".join([OPENING, VERIFY_SENTENCE, CLOSING]), limit) for aid in verify}

@@ -60,7 +60,9 @@ def ingest(
                 f"{escape(s.file)}: {s.rows} rows; assignments {s.assignments_new} new, {s.assignments_updated} "
                 f"updated, {s.assignments_unchanged} unchanged"
                 + (f", {s.assignments_stale} stale (older status kept in history)" if s.assignments_stale else "")
-                + f"; {s.answers_new} new answers ({s.answers} in all); {s.quarantined} quarantined; "
+                + f"; {s.answers_new} new answers ({s.answers} in all)"
+                + (f"; {s.verifications_new} new verifications ({s.verifications} in all)" if s.verifications else "")
+                + f"; {s.quarantined} quarantined; "
                 f"kept as {escape(s.stored_path)}; {s.seconds:.2f} s",
                 highlight=False,
             )
@@ -193,6 +195,16 @@ def qc(
         console.print(
             f"  semantic check: {result.n_semantic_checked} answers compared with their HIT's other pairs, "
             f"{result.flags.get('off_topic_semantic', 0)} fit another pair better",
+            highlight=False,
+            soft_wrap=True,
+        )
+    v = result.verification
+    if v.get("verifications"):
+        console.print(
+            f"  verification: {v['verifications']} verifications in {v['verify_assignments']} verify assignments "
+            f"({v['self_verifications']} by the instruction's author, not counted); {v['instructions_verified']} "
+            f"instructions verified: {v['instructions_followed']} followed by most verifiers, "
+            f"{v['instructions_unfollowable']} no one could follow",
             highlight=False,
             soft_wrap=True,
         )
