@@ -1,5 +1,6 @@
 """A verify HIT in a real browser (Debian's chromium, driven by Playwright): in ``serve``, a click
-on a known pixel of the scaled picture is stored as that pixel of the native image; the same page
+on a known pixel of the scaled picture is stored as that pixel of the native image and, once
+ingested, as a table point that projects back onto that pixel; the same page
 from ``make-hits`` (the HTMLQuestion) posts to MTurk's externalSubmit with the assignmentId, stays
 unsubmittable in preview mode, and asks an author of one of its instructions to return it."""
 
@@ -14,10 +15,14 @@ from pathlib import Path
 from typing import Iterator
 from urllib.parse import parse_qs, urlencode
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from paragon_data import mturk_format as mt
+from paragon_data.camera import TABLE_TOP_Z
+from paragon_data.verification import load_geometry
+from paragon_data.workspace import open_workspace
 from paragon_data.cli import app as cli
 from tests.browser import needs_chromium
 
@@ -113,6 +118,21 @@ def test_a_click_in_serve_is_stored_in_native_image_pixels(verify_batch: Path, s
     _assert_the_pixel(fields["click_x_1"], fields["click_y_1"], PIXEL)
     assert fields["verdict_2"] == "several_fit" and fields["reason_2"] == "which <b>box</b>?"
     assert fields["click_x_3"] == "" and fields["verdict_3"] == "cannot_follow" and float(fields["seconds_1"]) > 0
+    _assert_the_table_point_projects_back(verify_batch.parents[1], verify_batch / "results.csv", hit_id, PIXEL)
+
+
+def _assert_the_table_point_projects_back(ws: Path, results: Path, hit_id: str, pixel: tuple[int, int]) -> None:
+    """Ingest the exported results; the stored table point of unit 1, projected through the
+    task's stored camera onto the table top, lands on the clicked pixel within 1 px."""
+    result = CliRunner().invoke(cli, ["ingest", "-w", str(ws), str(results)])
+    assert result.exit_code == 0, result.output
+    with open_workspace(ws).connect(read_only=True) as con:
+        task_id, x, y = con.execute(
+            "SELECT task_id, table_x, table_y FROM verifications WHERE hit_id = ? AND position = 1", [hit_id]
+        ).fetchone()
+        camera = load_geometry(con, [task_id])[task_id].camera
+    (u, v) = camera.project(np.array([[x, y, TABLE_TOP_Z]]))[0]
+    assert abs(u - (pixel[0] + 0.5)) <= 1.0 and abs(v - (pixel[1] + 0.5)) <= 1.0, (u, v, pixel)
 
 
 class _Quiet(http.server.SimpleHTTPRequestHandler):
