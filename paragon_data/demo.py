@@ -1,12 +1,15 @@
 """The whole loop on one machine, with embedded defaults: ``paragon-data demo``.
 
-init -> generate -> make-hits -> simulate-workers -> ingest -> qc -> split -> train -> finetune
--> evaluate -> report. Every stage calls the same functions as its command, on the workspace
+init -> generate -> make-hits -> simulate-workers -> ingest -> qc -> verify -> split -> train ->
+finetune -> evaluate -> report. Every stage calls the same functions as its command, on the workspace
 ``OUT/ws``; the report is ``OUT/report.html`` (with ``report.json`` and ``report_metrics.csv``), and
 ``OUT/demo.json`` records the settings and each stage's wall time.
 
 The defaults (``DemoConfig``) fit a 2-core machine in a few minutes: 300 small scenes (320x240),
 one HIT batch over half of the structured train tasks with three simulated workers per HIT, a
+verification round over the instructions QC kept (``make-hits --kind verify``: each placed by two
+simulated verifiers from the words and the before image, ingested and scored, then QC again, so
+the report has its human-ceiling row and the cost of verifying stands beside the batch's), a
 small model (16 particles, 4 GNN iterations) pretrained briefly on the templated instructions of
 the other scenes (the pretraining recipe leaves HIT scenes out) and fine-tuned on the
 simulated crowd's approved instructions (people and the simulated crowd: ``source = 'collected'``,
@@ -145,6 +148,7 @@ STAGES = (
     "simulate-workers",
     "ingest",
     "qc",
+    "verify",
     "split",
     "train",
     "finetune",
@@ -185,6 +189,7 @@ def run_demo(
         lambda: _simulate(state["ws"], config, state),
         lambda: _ingest(state["ws"], state),
         lambda: _qc(state["ws"]),
+        lambda: _verify(state["ws"], config, state),
         lambda: _split(state["ws"], config),
         lambda: _train(state["ws"], config, state, progress, console),
         lambda: _finetune(state["ws"], config, state, progress, console),
@@ -257,9 +262,11 @@ def _generate(ws: Workspace, config: DemoConfig) -> tuple[str, bool]:
     return message, summary.generated == 0 and summary.skipped == 0
 
 
-def _batch(ws: Workspace) -> tuple[str, Path] | None:
+def _batch(ws: Workspace, kind: str = "write") -> tuple[str, Path] | None:
     with ws.connect(read_only=True) as con:
-        row = con.execute("SELECT batch_id, folder FROM hit_batches ORDER BY created_at LIMIT 1").fetchone()
+        row = con.execute(
+            "SELECT batch_id, folder FROM hit_batches WHERE kind = ? ORDER BY created_at LIMIT 1", [kind]
+        ).fetchone()
     if row is None:
         return None
     folder = Path(row[1])
@@ -327,6 +334,46 @@ def _qc(ws: Workspace) -> tuple[str, bool]:
         f"{r.n_assignments} assignments: {r.n_approve} approve, {r.n_reject} reject, {r.n_review} review; "
         f"{r.n_workers_flagged} workers flagged",
         False,
+    )
+
+
+def _verify(ws: Workspace, config: DemoConfig, state: dict[str, Any]) -> tuple[str, bool]:
+    """The verification round: a verify batch of the write batch's kept instructions, simulated
+    verifiers (the write crowd's pool: authors never verify their own), ingest, QC again."""
+    from paragon_data.config import with_overrides
+    from paragon_data.crowd import RESULTS_NAME
+    from paragon_data.crowd_verify import simulate_verify_batch
+    from paragon_data.hits import load_manifest
+    from paragon_data.ingest.load import ingest_file
+    from paragon_data.qc import run_qc
+    from paragon_data.verify_hits import build_verify_batch
+
+    found = _batch(ws, "verify")
+    skipped = found is not None
+    if found is None:
+        hits = with_overrides(ws.config.hits, seed=config.seed)
+        summary = build_verify_batch(ws, hits, ws.config.verify, from_batches=[state["batch"][0]])
+        found = (summary.batch_id, summary.folder)
+    batch_id, folder = found
+    if not (folder / RESULTS_NAME).is_file():
+        crowd = with_overrides(
+            ws.config.crowd, workers=config.crowd_workers, bad_fraction=config.bad_fraction, seed=config.seed + 1
+        )
+        simulate_verify_batch(folder, ws, crowd)
+        skipped = False
+    with ws.connect() as con:
+        ingested = ingest_file(con, folder / RESULTS_NAME, root=ws.root)
+        followed, counted = con.execute(
+            "SELECT count(*) FILTER (WHERE success), count(*) FROM verifications "
+            "WHERE batch_id = ? AND NOT gold AND NOT self_verification",
+            [batch_id],
+        ).fetchone()
+    run_qc(ws, ws.config.qc)
+    cost = load_manifest(folder)["cost"]
+    return (
+        f"batch {batch_id}: {ingested.rows} verify assignments, {followed} of {counted} placements "
+        f"followed the instruction; ${cost['total']:.2f} on MTurk at ${cost['hourly_pay_usd']:.2f}/h",
+        skipped and ingested.assignments_new == 0,
     )
 
 

@@ -23,6 +23,7 @@ def test_tiny_demo_runs_every_stage_and_writes_the_report(tmp_path_factory: pyte
     html = result.report.read_text(encoding="utf-8")
     for section in ('id="categories"', 'id="finetune"', 'id="gallery"', 'id="data"', "<svg", "data:image/jpeg;base64"):
         assert section in html
+    assert 'class="human-row"' in html, "the verification round fills the human-ceiling row"
     assert set(result.evaluations) == {
         "pretrain on collected/test",
         "pretrain on template/test",
@@ -35,8 +36,11 @@ def test_tiny_demo_runs_every_stage_and_writes_the_report(tmp_path_factory: pyte
     with result_ws(result).connect(read_only=True) as con:
         kinds = dict(con.execute("SELECT run_id, kind FROM training_runs").fetchall())
         sources = {r[0] for r in con.execute("SELECT DISTINCT source FROM assignments").fetchall()}
+        kinds_of_batches = {r[0] for r in con.execute("SELECT kind FROM hit_batches").fetchall()}
+        n_verifications = con.execute("SELECT count(*) FROM verifications WHERE NOT self_verification").fetchone()[0]
     assert kinds == {result.pretrain_run: "train", result.finetune_run: "finetune"}
     assert sources == {"simulated"}
+    assert kinds_of_batches == {"write", "verify"} and n_verifications > 0
 
 
 def result_ws(result):
@@ -54,7 +58,7 @@ def test_re_running_the_demo_resumes_without_redoing_work(tmp_path_factory: pyte
     shutil.copytree(first.out, copy)
     again = run_demo(copy, tiny_demo_config_for(base))
     skipped = {s.name for s in again.stages if s.skipped}
-    assert {"init", "generate", "make-hits", "simulate-workers", "ingest", "split", "train", "finetune"} <= skipped
+    assert {"init", "generate", "make-hits", "simulate-workers", "ingest", "verify", "split", "train", "finetune"} <= skipped
     assert "evaluate" in skipped, "the stored evaluations of the same checkpoints are reused"
     assert (again.pretrain_run, again.finetune_run) == (first.pretrain_run, first.finetune_run)
     assert again.evaluations == first.evaluations

@@ -298,7 +298,19 @@ def test_an_evaluation_with_inference_overrides_shows_them(
     assert result.eval_id in html and "<small>eval_particles=12</small>" in html
 
 
-def test_without_verifications_the_human_row_says_it_is_empty(report) -> None:
+def test_the_demos_verification_round_fills_the_human_row(report) -> None:
+    html = report.html.read_text(encoding="utf-8")
+    assert any(h["selection"] == "collected/test" for h in report.data["human_ceiling"])
+    assert 'class="human-row"' in html
+
+
+def test_without_verifications_the_human_row_says_it_is_empty(
+    runs: tuple[str, str], tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    ws = copy_demo(tmp_path_factory.getbasetemp(), tmp_path_factory.mktemp("no-human") / "ws")
+    with ws.connect() as con:
+        con.execute("DELETE FROM verifications")
+    report = write_report(ws, list(runs), tmp_path_factory.mktemp("no-human-out") / "report.html", gallery_size=2)
     html = report.html.read_text(encoding="utf-8")
     assert report.data["human_ceiling"] == [] and report.data["unfollowed"] == []
     assert "No human row: no verifications" in html and 'class="human-row"' not in html
@@ -309,6 +321,7 @@ def test_the_human_ceiling_beside_the_model_and_what_people_could_not_follow(
 ) -> None:
     ws = copy_demo(tmp_path_factory.getbasetemp(), tmp_path_factory.mktemp("human") / "ws")
     with ws.connect() as con:
+        con.execute("DELETE FROM verifications")  # only the rows below: their figures are known
         picked = con.execute(
             "SELECT answer_id, task_id FROM collected_instructions WHERE split = 'test' ORDER BY 1 LIMIT 6"
         ).fetchall()
