@@ -58,7 +58,8 @@ def test_re_running_the_demo_resumes_without_redoing_work(tmp_path_factory: pyte
     shutil.copytree(first.out, copy)
     again = run_demo(copy, tiny_demo_config_for(base))
     skipped = {s.name for s in again.stages if s.skipped}
-    assert {"init", "generate", "make-hits", "simulate-workers", "ingest", "verify", "split", "train", "finetune"} <= skipped
+    resumed = {"init", "generate", "make-hits", "simulate-workers", "ingest", "verify", "split", "train", "finetune"}
+    assert resumed <= skipped
     assert "evaluate" in skipped, "the stored evaluations of the same checkpoints are reused"
     assert (again.pretrain_run, again.finetune_run) == (first.pretrain_run, first.finetune_run)
     assert again.evaluations == first.evaluations

@@ -21,9 +21,9 @@ from typer.testing import CliRunner
 
 from paragon_data import mturk_format as mt
 from paragon_data.camera import TABLE_TOP_Z
+from paragon_data.cli import app as cli
 from paragon_data.verification import load_geometry
 from paragon_data.workspace import open_workspace
-from paragon_data.cli import app as cli
 from tests.browser import needs_chromium
 
 pytestmark = [pytest.mark.slow, needs_chromium]
