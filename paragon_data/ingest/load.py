@@ -21,8 +21,9 @@ One transaction per file, on the rows ``parse.stage_file`` staged and typed (scr
    HIT's units in ``hit_units``). What cannot be mapped goes to ``ingest_quarantine`` with the
    reason and the file line; quarantined answers are mapped again whenever their file is ingested
    again.
-4. **verifications**: a row of a verify batch (``hit_batches.kind = 'verify'``) has no pairs but
-   one unit per ``verify_units`` row of its HIT (``click_x_k``, ``click_y_k``, ``verdict_k``,
+4. **verifications**: a row of a verify batch (``hit_batches.kind = 'verify'``) has no pairs
+   (its ``Input.task_id_k`` columns name units, never answers) but one unit per ``verify_units``
+   row of its HIT (``click_x_k``, ``click_y_k``, ``verdict_k``,
    ``reason_k``, ``seconds_k``): ``paragon_data.verification`` scores each click and stores it in
    ``verifications``, bad units in ``ingest_quarantine``, in the same transaction.
 
@@ -561,7 +562,7 @@ def _build_pairs(con: duckdb.DuckDBPyConnection, positions: list[int]) -> None:
     pairs = " UNION ALL ".join(
         f"SELECT {common}, {k} AS position, _p{k}_task AS answer_task_id, _p{k}_input AS input_task_id, "
         f"_p{k}_text AS instruction, _p{k}_seconds AS seconds, _p{k}_pasted AS pasted "
-        f"FROM ingest_rows WHERE _p{k}_given"
+        f"FROM ingest_rows WHERE _p{k}_given AND _row_number NOT IN (SELECT _row_number FROM ingest_verify_rows)"
         for k in positions
     ) or (
         f"SELECT {common}, 0 AS position, NULL::VARCHAR AS answer_task_id, NULL::VARCHAR AS input_task_id, "
