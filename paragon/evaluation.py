@@ -38,6 +38,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import torch
 
 from paragon.cache import Encoders, attach_features
@@ -50,10 +51,11 @@ from paragon.data import (
     examples_for,
     load_selection,
 )
+from paragon.modeling_paragon import ParagonOutput
 from paragon.training import Checkpoint, load_checkpoint, resolve_checkpoint, seed_for, shard_name, workspace_path
 from paragon_data.catalog import held_out_colours
 from paragon_data.cluster import check_backend
-from paragon_data.programs import METRICS, Program, scores
+from paragon_data.programs import METRICS, Program, repeat_scores
 from paragon_data.workspace import Workspace
 
 CATEGORIES = ("single", "comp", "comp*")
@@ -150,19 +152,25 @@ def cell_of(example: Example) -> str:
     return f"{category_of(example)}/{'ambiguous' if example.task.ambiguous else 'unambiguous'}"
 
 
-def score_all(examples: Sequence[Example], predictions: Predictions) -> dict[str, np.ndarray]:
-    """Every metric ``(N,)`` of each example's weighted particles (table metres), by name,
-    via ``programs.scores``."""
-    if len(examples) != len(predictions.particles):
-        raise ValueError(f"{len(examples)} examples but {len(predictions.particles)} predictions")
+def score_repeats(examples: Sequence[Example], runs: Sequence[Predictions]) -> dict[str, np.ndarray]:
+    """Every metric ``(R, N)`` of each run's weighted particles (table metres) per example, by
+    name, via ``programs.repeat_scores``: one call per example for all R runs."""
+    for predictions in runs:
+        if len(examples) != len(predictions.particles):
+            raise ValueError(f"{len(examples)} examples but {len(predictions.particles)} predictions")
+    particles = np.stack([p.particles for p in runs], axis=1)  # (N, R, K, 2)
+    weights = np.stack([p.weights for p in runs], axis=1)  # (N, R, K)
     programs: dict[str, Program] = {}
-    out = {name: np.empty(len(examples)) for name in METRICS}
+    out = np.empty((len(runs), len(examples), len(METRICS)))
     for i, ex in enumerate(examples):
         program = programs.get(ex.task_id) or programs.setdefault(ex.task_id, Program.from_json(ex.program))
-        got = scores(program, predictions.particles[i], predictions.weights[i], ex.layout)
-        for name in METRICS:
-            out[name][i] = getattr(got, name)
-    return out
+        out[:, i] = repeat_scores(program, particles[i], weights[i], ex.layout)
+    return {name: out[..., m] for m, name in enumerate(METRICS)}
+
+
+def score_all(examples: Sequence[Example], predictions: Predictions) -> dict[str, np.ndarray]:
+    """Every metric ``(N,)`` of one run's weighted particles per example, by name (``score_repeats``)."""
+    return {name: values[0] for name, values in score_repeats(examples, [predictions]).items()}
 
 
 def score(examples: Sequence[Example], predictions: Predictions) -> np.ndarray:
@@ -176,14 +184,25 @@ def bootstrap_interval(
     """The ``CONFIDENCE`` percentile interval of the mean of ``values`` (N,) over examples, when
     the tasks behind them (``tasks`` (N,), one id per example) are drawn again with replacement:
     the examples of one task go in and out together."""
+    ((low, high),) = bootstrap_intervals(np.asarray(values, dtype=float)[None], tasks, rng, resamples)
+    return low, high
+
+
+def bootstrap_intervals(
+    values: np.ndarray, tasks: np.ndarray, rng: np.random.Generator, resamples: int = BOOTSTRAP
+) -> list[tuple[float, float]]:
+    """``bootstrap_interval`` of each row of ``values`` (M, N) under the same draws of tasks."""
     ids, index = np.unique(tasks, return_inverse=True)
-    totals = np.bincount(index, weights=values, minlength=len(ids))  # (T,) per task
     counts = np.bincount(index, minlength=len(ids)).astype(float)  # (T,)
     draws = rng.integers(0, len(ids), size=(resamples, len(ids)))  # (S, T)
-    means = totals[draws].sum(axis=1) / counts[draws].sum(axis=1)  # (S,)
+    drawn = counts[draws].sum(axis=1)  # (S,) examples in each resample
     tail = (1 - CONFIDENCE) / 2 * 100
-    low, high = np.percentile(means, [tail, 100 - tail])
-    return float(low), float(high)
+    out = []
+    for row in values:
+        totals = np.bincount(index, weights=row, minlength=len(ids))  # (T,) per task
+        low, high = np.percentile(totals[draws].sum(axis=1) / drawn, [tail, 100 - tail])
+        out.append((float(low), float(high)))
+    return out
 
 
 def summarise(
@@ -208,13 +227,15 @@ def summarise(
     for (kind, name), idx in groups.items():
         if not idx:
             continue
+        # The same draws for each metric of the group.
+        rng = np.random.default_rng([seed & 0xFFFFFFFFFFFFFFFF, *f"{kind}/{name}".encode()])
+        chosen = {metric: values[:, idx] for metric, values in by_metric.items()}  # (R, n) each
+        means = np.stack([values.mean(axis=0) for values in chosen.values()])  # (M, n) over repeats
+        intervals = bootstrap_intervals(means, tasks[idx], rng)
         stats = {}
-        for metric, values in by_metric.items():
-            # The same draws for each metric of the group.
-            rng = np.random.default_rng([seed & 0xFFFFFFFFFFFFFFFF, *f"{kind}/{name}".encode()])
-            per_repeat = values[:, idx].mean(axis=1)  # (R,)
+        for (metric, values), (low, high) in zip(chosen.items(), intervals):
+            per_repeat = values.mean(axis=1)  # (R,)
             std = float(per_repeat.std(ddof=1)) if len(per_repeat) > 1 else 0.0
-            low, high = bootstrap_interval(values[:, idx].mean(axis=0), tasks[idx], rng)
             stats[metric] = Stat(float(per_repeat.mean()), std, low, high, tuple(map(float, per_repeat)))
         metrics.append(Metric(kind, name, len(idx), stats))
     order = {"overall": 0, "category": 1, "cell": 2, "ambiguity": 3, "colours": 4, "relation": 5}
@@ -222,6 +243,70 @@ def summarise(
 
 
 @torch.no_grad()
+def predict_repeats(
+    checkpoint: Checkpoint,
+    examples: Sequence[Example],
+    seeds: Sequence[int],
+    batch_size: int = 64,
+    device: str = "cpu",
+    attention: bool = False,
+    on_batch: Callable[[int], None] | None = None,
+    offset: int = 0,
+) -> list[Predictions]:
+    """One forward pass (eval mode, ``alpha_eval``) per seed over examples with features attached.
+
+    Each batch is collated and encoded (parsing, grounding: no random draw in eval mode) once and
+    its particles drawn for every seed, each from the seed of the batch's position
+    (``seed_for(seed, offset + start)``), so a seed's predictions are those of a pass of its own.
+    ``on_batch(n)`` after each batch of n examples of one seed (progress bars). ``offset``: where
+    these examples start in a longer list split into shards (a multiple of ``batch_size``), so
+    the shards of a list give the predictions of the whole. ``attention``: the first seed's
+    ``Predictions`` also carry the soft parser's attention (the same for every seed).
+    """
+    model, config = checkpoint.model, checkpoint.config
+    model.eval()
+    particles: list[list[np.ndarray]] = [[] for _ in seeds]
+    weights: list[list[np.ndarray]] = [[] for _ in seeds]
+    attentions: list[dict[str, np.ndarray]] = []
+    for start in range(0, len(examples), batch_size):
+        chunk = examples[start : start + batch_size]
+        batch = collate(chunk, device, supervision=False)
+        encoding = model.encode(batch)
+        bounds = torch.tensor([ex.bounds for ex in chunk], dtype=torch.float64, device=device)[:, None, :]
+        for r, seed in enumerate(seeds):
+            generator = torch.Generator(device=device).manual_seed(seed_for(seed, offset + start))
+            out = model(batch, alpha=config.alpha(False), generator=generator, encoding=encoding)
+            particles[r].append(denormalise(out.particles.double(), bounds).cpu().numpy())  # (b, K, 2)
+            weights[r].append(out.log_weights.double().exp().cpu().numpy())
+            if on_batch:
+                on_batch(len(chunk))
+        if attention:
+            attentions.extend(_attention(chunk, out))
+    if any(len({p.shape[1] for p in per_seed}) > 1 for per_seed in particles):
+        raise ValueError("the model returned different particle counts across batches")
+    return [
+        Predictions(np.concatenate(p), np.concatenate(w), attentions if attention and r == 0 else None)
+        for r, (p, w) in enumerate(zip(particles, weights))
+    ]
+
+
+def _attention(chunk: Sequence[Example], out: ParagonOutput) -> list[dict[str, np.ndarray]]:
+    """Per example of a batch, the soft parser's attention over its tokens and the grounding beliefs."""
+    rows = []
+    for i, ex in enumerate(chunk):
+        n, o = len(ex.parse), len(ex.obj_pos)
+        rows.append(
+            {
+                "subject": out.subject_attn[i, :n].float().cpu().numpy(),
+                "objects": out.object_attn[i, :, :n].float().cpu().numpy(),
+                "relations": out.relation_attn[i, :, :n].float().cpu().numpy(),
+                "subject_belief": out.subject_belief[i, :o].float().cpu().numpy(),
+                "object_belief": out.object_belief[i, :, :o].float().cpu().numpy(),
+            }
+        )
+    return rows
+
+
 def predict_examples(
     checkpoint: Checkpoint,
     examples: Sequence[Example],
@@ -232,42 +317,9 @@ def predict_examples(
     on_batch: Callable[[int], None] | None = None,
     offset: int = 0,
 ) -> Predictions:
-    """One forward pass (eval mode, ``alpha_eval``) over examples with features attached;
-    ``on_batch(n)`` after each batch of n examples (progress bars). ``offset``: where these
-    examples start in a longer list split into shards (a multiple of ``batch_size``): each batch
-    draws its particles from the seed of its position in that list, so the shards of a list give
-    the predictions of the whole."""
-    model, config = checkpoint.model, checkpoint.config
-    model.eval()
-    particles, weights = [], []
-    attentions: list[dict[str, np.ndarray]] = []
-    for start in range(0, len(examples), batch_size):
-        chunk = examples[start : start + batch_size]
-        batch = collate(chunk, device, supervision=False)
-        generator = torch.Generator(device=device).manual_seed(seed_for(seed, offset + start))
-        out = model(batch, alpha=config.alpha(False), generator=generator)
-        bounds = torch.tensor([ex.bounds for ex in chunk], dtype=torch.float64, device=out.particles.device)
-        metres = denormalise(out.particles.double(), bounds[:, None, :])  # (b, K, 2)
-        particles.append(metres.cpu().numpy())
-        weights.append(out.log_weights.double().exp().cpu().numpy())
-        if on_batch:
-            on_batch(len(chunk))
-        if attention:
-            for i, ex in enumerate(chunk):
-                n, o = len(ex.parse), len(ex.obj_pos)
-                attentions.append(
-                    {
-                        "subject": out.subject_attn[i, :n].float().cpu().numpy(),
-                        "objects": out.object_attn[i, :, :n].float().cpu().numpy(),
-                        "relations": out.relation_attn[i, :, :n].float().cpu().numpy(),
-                        "subject_belief": out.subject_belief[i, :o].float().cpu().numpy(),
-                        "object_belief": out.object_belief[i, :, :o].float().cpu().numpy(),
-                    }
-                )
-    k = max(p.shape[1] for p in particles)
-    if any(p.shape[1] != k for p in particles):
-        raise ValueError("the model returned different particle counts across batches")
-    return Predictions(np.concatenate(particles), np.concatenate(weights), attentions if attention else None)
+    """One forward pass over examples with one seed (``predict_repeats``)."""
+    (predictions,) = predict_repeats(checkpoint, examples, [seed], batch_size, device, attention, on_batch, offset)
+    return predictions
 
 
 def prepared_examples(
@@ -345,12 +397,8 @@ def evaluate(
 
         runs = predict_repeats_on_ray(checkpoint, examples, seeds, batch_size, device, address, on_batch=advance)
     else:
-        runs = [
-            predict_examples(checkpoint, examples, s, batch_size, device, attention=r == 0, on_batch=advance)
-            for r, s in enumerate(seeds)
-        ]
-    per_run = [score_all(examples, p) for p in runs]
-    scored = {name: np.stack([s[name] for s in per_run]) for name in METRICS}  # (R, N) each
+        runs = predict_repeats(checkpoint, examples, seeds, batch_size, device, attention=True, on_batch=advance)
+    scored = score_repeats(examples, runs)  # (R, N) each
     seconds = time.perf_counter() - start
     metrics = summarise(examples, scored, seed)
     rel = workspace_path(workspace, path)
@@ -371,25 +419,7 @@ def store_evaluation(
 ) -> None:
     """Write ``evaluation_runs``, ``evaluation_metrics``, ``predictions``, ``prediction_attention`` at once."""
     overall = result.metric("overall", "all")
-    rows = []
-    for r, (seed, pred) in enumerate(zip(result.seeds, runs)):
-        best = pred.weights.argmax(axis=1)
-        for i, ex in enumerate(examples):
-            rows.append(
-                {
-                    "eval_id": result.eval_id,
-                    "repeat": r,
-                    "instruction_id": ex.instruction_id,
-                    "task_id": ex.task_id,
-                    "seed": seed,
-                    **{name: float(result.scores[name][r, i]) for name in METRICS},
-                    "particles": pred.particles[i].tolist(),
-                    "weights": pred.weights[i].tolist(),
-                    "best_x": float(pred.particles[i, best[i], 0]),
-                    "best_y": float(pred.particles[i, best[i], 1]),
-                }
-            )
-    frame = pd.DataFrame(rows)  # noqa: F841 - read by DuckDB below
+    frame = prediction_table(result, examples, runs)  # noqa: F841 - read by DuckDB below
     attention = [
         [result.eval_id, ex.instruction_id, json.dumps(list(ex.parse.tokens) if ex.parse is not None else [])]
         + [json.dumps(np.round(np.asarray(att[key], dtype=float), 4).tolist()) for key in _ATTENTION_KEYS]
@@ -458,6 +488,35 @@ def store_evaluation(
         except BaseException:
             con.execute("ROLLBACK")
             raise
+
+
+def prediction_table(result: EvaluationResult, examples: Sequence[Example], runs: Sequence[Predictions]) -> pa.Table:
+    """The ``predictions`` rows of an evaluation, repeat by repeat, as Arrow columns built from
+    the runs' arrays (no Python object per particle)."""
+    particles = np.stack([p.particles for p in runs])  # (R, N, K, 2)
+    weights = np.stack([p.weights for p in runs])  # (R, N, K)
+    R, N, K = weights.shape
+    best = np.take_along_axis(particles, weights.argmax(axis=2)[..., None, None], axis=2)[:, :, 0]  # (R, N, 2)
+    points = _lists(pa.array(particles.reshape(-1)), 2, R * N * K)
+    return pa.table(
+        {
+            "eval_id": pa.array([result.eval_id] * (R * N)),
+            "repeat": pa.array(np.repeat(np.arange(R, dtype=np.int32), N)),
+            "instruction_id": pa.array([ex.instruction_id for ex in examples] * R),
+            "task_id": pa.array([ex.task_id for ex in examples] * R),
+            "seed": pa.array(np.repeat(np.asarray(result.seeds, dtype=np.int64), N)),
+            **{name: pa.array(result.scores[name].reshape(-1).astype(float)) for name in METRICS},
+            "particles": _lists(points, K, R * N),
+            "weights": _lists(pa.array(weights.reshape(-1)), K, R * N),
+            "best_x": pa.array(best[..., 0].reshape(-1)),
+            "best_y": pa.array(best[..., 1].reshape(-1)),
+        }
+    )
+
+
+def _lists(values: pa.Array, width: int, rows: int) -> pa.ListArray:
+    """``values`` cut into ``rows`` lists of ``width`` each."""
+    return pa.ListArray.from_arrays(pa.array(np.arange(0, rows * width + 1, width, dtype=np.int32)), values)
 
 
 def placements_for(

@@ -1,10 +1,11 @@
 """``evaluate --backend ray``: the forward passes of an evaluation as Ray tasks.
 
-The work unit is a shard of examples x one repeat: ``evaluation.predict_examples`` on
-consecutive examples starting at a multiple of the batch size, so every batch and the seed it
-draws its particles from are those of the local pass over all examples, and the shards put back
-in order are the local predictions. The checkpoint and each shard's examples (features attached)
-go to the object store once; scoring and storing stay on the driver, as locally.
+The work unit is a shard of examples with every repeat: ``evaluation.predict_repeats`` on
+consecutive examples starting at a multiple of the batch size (each batch encoded once for all
+seeds, as locally), so every batch and the seeds it draws its particles from are those of the
+local pass over all examples, and the shards put back in order are the local predictions. The
+checkpoint goes to the object store once, each shard's examples (features attached) with its
+task; scoring and storing stay on the driver, as locally.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from paragon.data import Example
-from paragon.evaluation import Predictions, predict_examples
+from paragon.evaluation import Predictions, predict_repeats
 from paragon.training import Checkpoint
 from paragon_data.cluster import RETRIES, ray_session
 
@@ -43,31 +44,29 @@ def predict_repeats_on_ray(
     address: str | None = None,
     on_batch: Callable[[int], None] | None = None,
 ) -> list[Predictions]:
-    """One ``Predictions`` per seed, as ``predict_examples`` gives locally (repeat 0 with the
-    parser's attention); ``on_batch(n)`` as each shard of n examples comes back. GPU devices ask
-    Ray for a GPU per task."""
+    """One ``Predictions`` per seed, as ``predict_repeats`` gives locally (repeat 0 with the
+    parser's attention); ``on_batch(n)`` as each shard comes back, n its examples x seeds. GPU
+    devices ask Ray for a GPU per task."""
     starts = shard_starts(len(examples), batch_size)
     stops = starts[1:] + [len(examples)]
     with ray_session(address) as ray:
         gpus = 0 if device == "cpu" else 1
-        task = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=RETRIES)(predict_examples)
+        task = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=RETRIES)(predict_repeats)
         model = ray.put(checkpoint)
-        shards = [ray.put(list(examples[a:b])) for a, b in zip(starts, stops)]
         refs = {
-            task.remote(model, shard, seed, batch_size, device, attention=r == 0, offset=start): (r, k)
-            for r, seed in enumerate(seeds)
-            for k, (shard, start) in enumerate(zip(shards, starts))
+            task.remote(model, list(examples[a:b]), list(seeds), batch_size, device, attention=True, offset=a): k
+            for k, (a, b) in enumerate(zip(starts, stops))
         }
-        parts: dict[tuple[int, int], Predictions] = {}
+        parts: dict[int, list[Predictions]] = {}
         pending = list(refs)
         try:
             while pending:
                 ready, pending = ray.wait(pending, num_returns=1)
-                parts[refs[ready[0]]] = ray.get(ready[0])
+                k = refs[ready[0]]
+                parts[k] = ray.get(ready[0])
                 if on_batch:
-                    r, k = refs[ready[0]]
-                    on_batch(stops[k] - starts[k])
+                    on_batch((stops[k] - starts[k]) * len(seeds))
         finally:
             for ref in pending:
                 ray.cancel(ref, force=True)
-    return [merge([parts[r, k] for k in range(len(starts))]) for r in range(len(seeds))]
+    return [merge([parts[k][r] for k in range(len(starts))]) for r in range(len(seeds))]

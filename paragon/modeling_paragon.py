@@ -68,6 +68,21 @@ class ParagonOutput:
     slot_gate: Tensor | None = None  # (B, N) each slot's gate 1 - p(none) as the GNN used it (eval rules applied)
 
 
+@dataclass
+class Encoding:
+    """What :meth:`ParagonModel.encode` gives the particle GNN: the parser's triplets, grounding
+    logits and beliefs (B, 1 + N, O) (subject first), the slots' relation embeddings (B, N, Dw),
+    relation logits (B, N, C + 1), gates (B, N) and ``between`` shares (B, N) (None when off)."""
+
+    triplets: "Triplets"
+    logits: Tensor
+    belief: Tensor
+    relations: Tensor
+    relation_logits: Tensor | None
+    slot_weight: Tensor | None
+    between_share: Tensor | None
+
+
 # --------------------------------------------------------------------------------------------
 # Soft parsing
 # --------------------------------------------------------------------------------------------
@@ -964,7 +979,9 @@ def gather_particles(x: Tensor, ancestors: Tensor) -> Tensor:
     """Particles ``x`` (B, V, K, D) reindexed by ``ancestors`` (B, K), the same for every node
     (V may be any node count, D any feature width)."""
     B, V, K, D = x.shape
-    return x.gather(2, ancestors[:, None, :, None].expand(B, V, K, D))
+    # Row copies by flat index: the same values as ``gather`` along K, several times faster on CPU.
+    rows = torch.arange(B * V, device=x.device).view(B, V, 1) * K + ancestors[:, None, :]  # (B, V, K)
+    return x.reshape(B * V * K, D).index_select(0, rows.reshape(-1)).view(B, V, K, D)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1009,10 +1026,11 @@ class ParagonModel(nn.Module):
         feats[mask] = self.crop_cnn(crops[mask])
         return feats
 
-    def forward(
-        self, batch: dict[str, Tensor], alpha: float | None = None, generator: torch.Generator | None = None
-    ) -> ParagonOutput:
-        alpha = self.config.alpha(self.training) if alpha is None else alpha
+    def encode(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Encoding:
+        """Everything before the particle GNN: parsing, grounding, the slots' relations and gates.
+
+        In eval mode it draws nothing from ``generator``, so evaluation computes it once per batch
+        and passes it to every seeded repeat (``forward(..., encoding=...)``)."""
         words, token_mask, obj_mask = batch["word_emb"], batch["token_mask"], batch["obj_mask"]
         if self.parser is not None:
             graph = (batch["pos_ids"], batch["edge_index"], batch["edge_type"])
@@ -1037,19 +1055,32 @@ class ParagonModel(nn.Module):
             between_share = (relation_probs[..., BETWEEN] / slot_weight.clamp(min=1e-6)).detach()  # (B, N)
         if slot_weight is not None and self.config.eval_close_duplicates and not self.training:
             slot_weight = close_duplicate_slots(slot_weight, belief[:, 1:])
+        return Encoding(t, logits, belief, relations, relation_logits, slot_weight, between_share)
+
+    def forward(
+        self,
+        batch: dict[str, Tensor],
+        alpha: float | None = None,
+        generator: torch.Generator | None = None,
+        encoding: Encoding | None = None,
+    ) -> ParagonOutput:
+        """``encoding``: this batch's :meth:`encode` in eval mode, reused across seeds."""
+        alpha = self.config.alpha(self.training) if alpha is None else alpha
+        e = self.encode(batch, generator) if encoding is None else encoding
+        t, logits, belief, relations, slot_weight = e.triplets, e.logits, e.belief, e.relations, e.slot_weight
         particles, log_weights = self.gnn(
             relations,
             belief[:, 1:],
             batch["obj_pos"],
             batch["obj_box"],
-            obj_mask,
+            batch["obj_mask"],
             alpha,
             generator,
             slot_weight=slot_weight,
             subject_belief=belief[:, 0],
             obj_radius=batch.get("obj_radius"),
             bounds=batch.get("bounds"),
-            between_share=between_share,
+            between_share=e.between_share,
         )
         factor_logits = None
         if self.gnn.relation is not None and "factor_offsets" in batch:
@@ -1069,7 +1100,7 @@ class ParagonModel(nn.Module):
             subject_belief=belief[:, 0],
             subject_logits=logits[:, 0],
             object_logits=logits[:, 1:],
-            relation_logits=relation_logits,
+            relation_logits=e.relation_logits,
             recovery_loss=t.recovery_loss,
             factor_logits=factor_logits,
             between_logits=between_logits,

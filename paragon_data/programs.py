@@ -185,16 +185,27 @@ class Scores:
 def scores(program: Program, points: np.ndarray, weights: np.ndarray, layout: Layout) -> Scores:
     """The metrics of weighted particles ``(K, 2)``, ``(K,)``, under the weights as given
     (normalised here); the heaviest particle is the first of the largest weight."""
-    weights = np.asarray(weights, float).reshape(-1)
-    total = weights.sum()
-    if total <= 0:
+    points, weights = np.asarray(points, float).reshape(1, -1, 2), np.asarray(weights, float).reshape(1, -1)
+    return Scores(*map(float, repeat_scores(program, points, weights, layout)[0]))
+
+
+def repeat_scores(program: Program, points: np.ndarray, weights: np.ndarray, layout: Layout) -> np.ndarray:
+    """``scores`` of R weighted particle sets of one program and scene at once: points
+    ``(R, K, 2)``, weights ``(R, K)`` -> ``(R, len(METRICS))``, each row the ``Scores`` of one
+    set (the margins of all R x K points in one call; each set's sums as for it alone)."""
+    weights = np.asarray(weights, float)
+    totals = weights.sum(axis=1)  # (R,)
+    if np.any(totals <= 0):
         raise ValueError("particle weights must have a positive sum")
-    ok = holds(program, points, layout)
-    return Scores(
-        success=float(weights[ok].sum() / total),
-        top1=float(ok[int(weights.argmax())]),
-        placeable=float(weights[placeable(program, points, layout)].sum() / total),
-    )
+    points = np.asarray(points, float).reshape(-1, 2)
+    clauses = clause_margins(program, points, layout).min(axis=0)  # (R*K,)
+    rules = placement_margin(points, layout, program.target, float(layout.radii[program.target]))
+    ok = (clauses > 0.0).reshape(weights.shape)
+    placed = (np.minimum(rules, clauses) > 0.0).reshape(weights.shape)
+    out = np.empty((len(weights), len(METRICS)))
+    for r, (w, total) in enumerate(zip(weights, totals)):
+        out[r] = w[ok[r]].sum() / total, float(ok[r, int(w.argmax())]), w[placed[r]].sum() / total
+    return out
 
 
 def success(program: Program, points: np.ndarray, weights: np.ndarray, layout: Layout) -> float:
