@@ -1,21 +1,31 @@
-"""Benchmark ``evaluate``: tasks/s of the local backend (the baseline) and of the Ray backend, in one run.
+"""Benchmark ``evaluate``: tasks/s of the evaluation as it runs and of the path it replaced, in one run, and of the Ray backend.
 
 Usage: python benchmarks/evaluate.py [--workspace WS --ckpt RUN | --scenes 300] [--recipe pretrain]
-       [--repeats 2] [--limit 0] [--ray-cpus 2] [--threads 0]
+       [--repeats 5] [--limit 0] [--ray-cpus 2] [--threads 0] [--no-ray]
 
 Without ``--workspace`` a temporary one is generated (``--scenes`` at 320x240) and the recipe is
 trained for ``--train-steps`` steps (evaluation speed does not depend on how well it places).
-Then, on the test split (features cached before anything is timed): ``evaluate`` with the local
-backend, its time split into the forward passes (``predict_examples``) and scoring
-(``programs.success`` via ``evaluation.score``), and ``evaluate --backend ray`` on a Ray instance
-of ``--ray-cpus`` CPUs started here; the two are checked to give the same successes. A task is
-one example x one repeat. Prints one JSON object; CPU seconds are this process's (all threads)
-and are the figure to compare on a shared machine (for Ray, only the driver's are seen).
+Then, on the test split (features cached before anything is timed), three ways to the same
+metrics:
+
+* ``previous``: the path ``evaluate`` took before (kept here only, to measure against): one
+  full forward pass per repeat (the parser and grounding again each time, the GNN's particles
+  resampled with ``torch.gather``) and ``programs.scores`` once per prediction, then
+  ``summarise``;
+* ``local``: ``evaluate`` itself (``store=False``), each batch encoded once for all repeats,
+  split into its forward passes (``predict_repeats``), scoring (``score_repeats``) and
+  ``summarise`` (the bootstrap intervals); ``store_s`` is what writing the rows adds;
+* ``ray``: ``evaluate --backend ray`` on a Ray instance of ``--ray-cpus`` CPUs started here.
+
+The three are checked to give the same scores and metrics to the last bit. A task is one
+example x one repeat. Prints one JSON object; CPU seconds are this process's (all threads) and
+are the figure to compare on a shared machine (for Ray, only the driver's are seen).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -31,9 +41,19 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from train import generated  # noqa: E402  (benchmarks/train.py, beside this script)
 
+from paragon import modeling_paragon  # noqa: E402
 from paragon.data import DataSelection  # noqa: E402
-from paragon.evaluation import evaluate, predict_examples, prepared_examples, score  # noqa: E402
+from paragon.evaluation import (  # noqa: E402
+    evaluate,
+    predict_examples,
+    predict_repeats,
+    prepared_examples,
+    score_repeats,
+    store_evaluation,
+    summarise,
+)
 from paragon.training import load_checkpoint, load_recipe, resolve_checkpoint, seed_for, train  # noqa: E402
+from paragon_data.programs import METRICS, Program, scores  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
 
@@ -53,6 +73,43 @@ def rates(tasks: int, wall: float, cpu: float) -> dict:
     }
 
 
+def gather_along_k(x: torch.Tensor, ancestors: torch.Tensor) -> torch.Tensor:
+    """The GNN's particle reindexing as it was: ``torch.gather`` with an expanded index."""
+    B, V, K, D = x.shape
+    return x.gather(2, ancestors[:, None, :, None].expand(B, V, K, D))
+
+
+@contextlib.contextmanager
+def previous_gather():
+    kept = modeling_paragon.gather_particles
+    modeling_paragon.gather_particles = gather_along_k
+    try:
+        yield
+    finally:
+        modeling_paragon.gather_particles = kept
+
+
+def previous_predictions(checkpoint, examples, seeds, batch_size):
+    """One full forward pass per repeat, as ``evaluate`` ran them before."""
+    with previous_gather():
+        return [predict_examples(checkpoint, examples, s, batch_size, attention=r == 0) for r, s in enumerate(seeds)]
+
+
+def previous_scores(examples, runs) -> dict[str, np.ndarray]:
+    """``programs.scores`` once per prediction, as ``evaluate`` scored before: (R, N) per metric."""
+    out = np.empty((len(runs), len(examples), len(METRICS)))
+    for r, run in enumerate(runs):
+        for i, ex in enumerate(examples):
+            got = scores(Program.from_json(ex.program), run.particles[i], run.weights[i], ex.layout)
+            out[r, i] = [getattr(got, name) for name in METRICS]
+    return {name: out[..., m] for m, name in enumerate(METRICS)}
+
+
+def same(a, b) -> bool:
+    """Scores and metrics equal to the last bit."""
+    return all(np.array_equal(a.scores[name], b.scores[name]) for name in METRICS) and a.metrics == b.metrics
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workspace", type=Path, default=None)
@@ -60,10 +117,11 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=300)
     parser.add_argument("--recipe", default="pretrain")
     parser.add_argument("--train-steps", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--limit", type=int, default=0)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--ray-cpus", type=int, default=2)
+    parser.add_argument("--no-ray", action="store_true", help="skip the Ray backend")
     parser.add_argument("--threads", type=int, default=0)
     args = parser.parse_args()
     if args.threads:
@@ -79,59 +137,71 @@ def main() -> None:
         examples = prepared_examples(workspace, checkpoint, selection)  # fills the feature cache, untimed
         tasks = len(examples) * args.repeats
         seeds = [seed_for(0, r) for r in range(args.repeats)]
+        batch = args.batch_size
 
-        runs, forward_wall, forward_cpu = timed(
-            lambda: [predict_examples(checkpoint, examples, s, args.batch_size) for s in seeds]
+        old_runs, old_forward_wall, old_forward_cpu = timed(previous_predictions, checkpoint, examples, seeds, batch)
+        old_scored, old_score_wall, old_score_cpu = timed(previous_scores, examples, old_runs)
+        _, old_sum_wall, old_sum_cpu = timed(summarise, examples, old_scored, 0)
+        runs, forward_wall, forward_cpu = timed(predict_repeats, checkpoint, examples, seeds, batch, attention=True)
+        scored, score_wall, score_cpu = timed(score_repeats, examples, runs)
+        _, sum_wall, sum_cpu = timed(summarise, examples, scored, 0)
+        local, local_wall, local_cpu = timed(evaluate, workspace, ckpt, selection, args.repeats, batch_size=batch, store=False)
+        _, store_wall, store_cpu = timed(
+            store_evaluation, workspace, local, checkpoint, selection, examples, runs
         )
-        _, score_wall, score_cpu = timed(lambda: [score(examples, p) for p in runs])
-        local, local_wall, local_cpu = timed(
-            evaluate, workspace, ckpt, selection, args.repeats, batch_size=args.batch_size, store=False
-        )
-        import ray
+        previous = {
+            "forward": rates(tasks, old_forward_wall, old_forward_cpu),
+            "scoring": rates(tasks, old_score_wall, old_score_cpu),
+            "summarise_s": round(old_sum_wall, 2),
+        }
+        old_wall = old_forward_wall + old_score_wall + old_sum_wall
+        previous = {**rates(tasks, old_wall, old_forward_cpu + old_score_cpu + old_sum_cpu), **previous}
+        identical = all(
+            np.array_equal(old_scored[name], local.scores[name]) and np.array_equal(scored[name], local.scores[name])
+            for name in METRICS
+        ) and all(np.array_equal(a.particles, b.particles) for a, b in zip(old_runs, runs))
+        on_ray = None
+        if not args.no_ray:
+            import ray
 
-        ray.init(num_cpus=args.ray_cpus, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
-        try:
-            on_ray, ray_wall, ray_cpu = timed(
-                evaluate,
-                workspace,
-                ckpt,
-                selection,
-                args.repeats,
-                batch_size=args.batch_size,
-                store=False,
-                backend="ray",
-            )
-        finally:
-            ray.shutdown()
-    print(
-        json.dumps(
-            {
-                "benchmark": "evaluate",
-                "recipe": args.recipe,
-                "examples": len(examples),
-                "repeats": args.repeats,
-                "tasks": tasks,
-                "particles": checkpoint.config.effective_eval_particles,
-                "torch_threads": torch.get_num_threads(),
-                "local_baseline": {
-                    **rates(tasks, local_wall, local_cpu),
-                    "seconds_in_evaluate": round(local.seconds, 2),
-                    "forward": rates(tasks, forward_wall, forward_cpu),
-                    "scoring": rates(tasks, score_wall, score_cpu),
-                },
-                "ray": {
-                    "wall_s": round(ray_wall, 2),
-                    "driver_cpu_s": round(ray_cpu, 2),  # the workers' CPU time is not seen from here
-                    "tasks_per_s": round(tasks / ray_wall, 1),
-                    "seconds_in_evaluate": round(on_ray.seconds, 2),
-                    "cpus": args.ray_cpus,
-                },
-                "identical_successes": bool(np.array_equal(local.success, on_ray.success)),
-                "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "load": os.getloadavg()},
-            },
-            indent=2,
-        )
-    )
+            ray.init(num_cpus=args.ray_cpus, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+            try:
+                on_ray, ray_wall, ray_cpu = timed(
+                    evaluate, workspace, ckpt, selection, args.repeats, batch_size=batch, store=False, backend="ray"
+                )
+            finally:
+                ray.shutdown()
+    record = {
+        "benchmark": "evaluate",
+        "recipe": args.recipe,
+        "examples": len(examples),
+        "repeats": args.repeats,
+        "tasks": tasks,
+        "particles": checkpoint.config.effective_eval_particles,
+        "torch_threads": torch.get_num_threads(),
+        "previous": previous,
+        "local": {
+            **rates(tasks, local_wall, local_cpu),
+            "seconds_in_evaluate": round(local.seconds, 2),
+            "forward": rates(tasks, forward_wall, forward_cpu),
+            "scoring": rates(tasks, score_wall, score_cpu),
+            "summarise_s": round(sum_wall, 2),
+            "store_s": round(store_wall, 2),
+        },
+        "speedup_cpu": round((old_forward_cpu + old_score_cpu + old_sum_cpu) / (forward_cpu + score_cpu + sum_cpu), 2),
+        "identical_to_previous": bool(identical and local.metrics == summarise(examples, old_scored, 0)),
+    }
+    if on_ray is not None:
+        record["ray"] = {
+            "wall_s": round(ray_wall, 2),
+            "driver_cpu_s": round(ray_cpu, 2),  # the workers' CPU time is not seen from here
+            "tasks_per_s": round(tasks / ray_wall, 1),
+            "seconds_in_evaluate": round(on_ray.seconds, 2),
+            "cpus": args.ray_cpus,
+            "identical_to_local": same(on_ray, local),
+        }
+    record["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(), "load": os.getloadavg()}
+    print(json.dumps(record, indent=2))
 
 
 if __name__ == "__main__":

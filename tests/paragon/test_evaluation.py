@@ -17,8 +17,13 @@ from paragon.cache import Encoders, attach_features
 from paragon.configuration_paragon import INFERENCE_FIELDS
 from paragon.data import OBSERVED_KEYS, DataSelection, collate, examples_for, load_examples
 from paragon.evaluation import (
+    BOOTSTRAP,
+    CONFIDENCE,
     Predictions,
     bootstrap_interval,
+    cell_of,
+    category_of,
+    colours_of,
     evaluate,
     placements_for,
     predict_examples,
@@ -476,3 +481,126 @@ def test_evaluate_help_names_every_inference_setting() -> None:
     # keeps that copy of INFERENCE_FIELDS whole.
     help_text = typing.get_type_hints(evaluate_command, include_extras=True)["set_"].__metadata__[0].help
     assert [f for f in INFERENCE_FIELDS if f not in help_text] == []
+
+
+# --- the fast path gives the results of the straightforward one, to the last bit ----------------
+
+
+def reference_predictions(checkpoint, examples, seed: int, batch_size: int) -> Predictions:
+    """One full forward pass per batch (parser and grounding included), the GNN's particles
+    reindexed with ``torch.gather``: how evaluation predicted before batches were encoded once."""
+    from paragon import modeling_paragon
+    from paragon.data import denormalise
+
+    def gather_along_k(x: torch.Tensor, ancestors: torch.Tensor) -> torch.Tensor:
+        B, V, K, D = x.shape
+        return x.gather(2, ancestors[:, None, :, None].expand(B, V, K, D))
+
+    model = checkpoint.model.eval()
+    particles, weights = [], []
+    kept, modeling_paragon.gather_particles = modeling_paragon.gather_particles, gather_along_k
+    try:
+        with torch.no_grad():
+            for start in range(0, len(examples), batch_size):
+                chunk = examples[start : start + batch_size]
+                generator = torch.Generator().manual_seed(seed_for(seed, start))
+                out = model(collate(chunk, supervision=False), alpha=checkpoint.config.alpha(False), generator=generator)
+                bounds = torch.tensor([ex.bounds for ex in chunk], dtype=torch.float64)
+                particles.append(denormalise(out.particles.double(), bounds[:, None, :]).numpy())
+                weights.append(out.log_weights.double().exp().numpy())
+    finally:
+        modeling_paragon.gather_particles = kept
+    return Predictions(np.concatenate(particles), np.concatenate(weights))
+
+
+def reference_scores(examples, runs) -> dict[str, np.ndarray]:
+    """Each metric (R, N) from its definition, one prediction at a time."""
+    from paragon_data.programs import holds, placeable
+
+    out = {name: np.empty((len(runs), len(examples))) for name in ("success", "top1", "placeable")}
+    for r, run in enumerate(runs):
+        for i, ex in enumerate(examples):
+            program, w = Program.from_json(ex.program), run.weights[i]
+            ok, placed = holds(program, run.particles[i], ex.layout), placeable(program, run.particles[i], ex.layout)
+            out["success"][r, i] = w[ok].sum() / w.sum()
+            out["top1"][r, i] = float(ok[int(w.argmax())])
+            out["placeable"][r, i] = w[placed].sum() / w.sum()
+    return out
+
+
+def reference_interval(values: np.ndarray, tasks: np.ndarray, rng: np.random.Generator) -> tuple[float, float]:
+    """The bootstrap over tasks of one metric, with draws of its own."""
+    ids, index = np.unique(tasks, return_inverse=True)
+    totals = np.bincount(index, weights=values, minlength=len(ids))
+    counts = np.bincount(index, minlength=len(ids)).astype(float)
+    draws = rng.integers(0, len(ids), size=(BOOTSTRAP, len(ids)))
+    tail = (1 - CONFIDENCE) / 2 * 100
+    low, high = np.percentile(totals[draws].sum(axis=1) / counts[draws].sum(axis=1), [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def group_members(examples, kind: str, name: str) -> list[int]:
+    """The positions of a group's examples, from the group's definition."""
+    of = {
+        "overall": lambda ex: {"all"},
+        "category": lambda ex: {category_of(ex)},
+        "cell": lambda ex: {cell_of(ex)},
+        "ambiguity": lambda ex: {"ambiguous" if ex.task.ambiguous else "unambiguous"},
+        "colours": lambda ex: {colours_of(ex)},
+        "relation": lambda ex: set(ex.task.relations),
+    }[kind]
+    return [i for i, ex in enumerate(examples) if name in of(ex)]
+
+
+def test_evaluate_gives_the_straightforward_path_to_the_last_bit(ws: Workspace, shipped_checkpoint: Path) -> None:
+    """Batches encoded once for all repeats, scoring of all repeats per example at once, shared
+    bootstrap draws and Arrow-built rows: the particles, weights, every score, every interval and
+    every stored row are those of one full forward pass per repeat scored one prediction at a
+    time (the shipped recipe's switches: free-space sampling, the relation and between factors)."""
+    selection, repeats, seed, batch_size = DataSelection(split=None), 3, 7, 8
+    result = evaluate(ws, shipped_checkpoint, selection, repeats=repeats, seed=seed, batch_size=batch_size)
+    checkpoint = load_checkpoint(shipped_checkpoint)
+    examples = prepared_examples(ws, checkpoint, selection)
+    assert len(examples) > 2 * batch_size  # several batches
+    runs = [reference_predictions(checkpoint, examples, s, batch_size) for s in result.seeds]
+    expected = reference_scores(examples, runs)
+    for name, values in expected.items():
+        np.testing.assert_array_equal(result.scores[name], values)
+    assert 0 < expected["success"].mean() < 1  # a real mix of hits and misses is compared
+    tasks = np.array([ex.task_id for ex in examples])
+    assert len(result.metrics) > 10
+    for metric in result.metrics:  # every group's intervals, each metric drawing its own
+        members = group_members(examples, metric.group_kind, metric.group_name)
+        for name, values in expected.items():
+            rng = np.random.default_rng([seed, *f"{metric.group_kind}/{metric.group_name}".encode()])
+            low_high = reference_interval(values[:, members].mean(axis=0), tasks[members], rng)
+            assert (metric.stats[name].ci_low, metric.stats[name].ci_high) == low_high
+    with ws.connect(read_only=True) as con:
+        stored = con.execute(
+            "SELECT repeat, instruction_id, task_id, seed, success, top1, placeable, particles, weights, best_x, best_y "
+            "FROM predictions WHERE eval_id = ? ORDER BY repeat, instruction_id",
+            [result.eval_id],
+        ).fetchall()
+    rows = []
+    for r, run in enumerate(runs):
+        for i, ex in enumerate(examples):
+            best = int(run.weights[i].argmax())
+            rows.append(
+                (r, ex.instruction_id, ex.task_id, result.seeds[r], *(expected[n][r, i] for n in expected),
+                 run.particles[i].tolist(), run.weights[i].tolist(), *map(float, run.particles[i, best]))
+            )  # fmt: skip
+    assert stored == sorted(rows, key=lambda row: (row[0], row[1]))
+
+
+def test_predict_repeats_draws_each_seed_as_its_own_pass(ws: Workspace, shipped_checkpoint: Path) -> None:
+    from paragon.evaluation import predict_repeats
+
+    checkpoint = load_checkpoint(shipped_checkpoint)
+    examples = prepared_examples(ws, checkpoint, DataSelection(split="test"))
+    together = predict_repeats(checkpoint, examples, [3, 9], batch_size=4, attention=True)
+    alone = [predict_examples(checkpoint, examples, s, batch_size=4) for s in (3, 9)]
+    for a, b in zip(together, alone):
+        assert np.array_equal(a.particles, b.particles) and np.array_equal(a.weights, b.weights)
+    assert not np.array_equal(together[0].particles, together[1].particles)
+    assert together[0].attention is not None and len(together[0].attention) == len(examples)
+    assert together[1].attention is None
