@@ -1,7 +1,8 @@
 """Evaluation: the metrics ARCHITECTURE.md defines, per category, with two kinds of spread.
 
 Each prediction (one forward pass on one example) gets three scores, all computed by
-``paragon_data.programs.scores`` on the particles turned back into table metres
+``paragon_data.programs.scores`` (``repeat_scores``: every repeat of an example in one call) on
+the particles turned back into table metres
 (``paragon.data.denormalise``) against the scene's true layout (objects' x, y and
 footprint_radius from the database, the viewer frame, the workspace bounds), under the model's
 own normalised particle weights (no tempering):
@@ -21,6 +22,12 @@ moved object or a reference has a colour only test scenes show; else ``seen``) a
 (the examples whose program uses it). Each group carries the sample standard deviation of its mean over repeats
 (inference noise) and a 95% percentile interval from a bootstrap over tasks (``BOOTSTRAP``
 resamples, seeded by the evaluation's seed; sampling error over which tasks were drawn).
+
+Speed without changing a bit (``benchmarks/evaluate.py`` measures it beside the path it
+replaced): each batch is collated and encoded (parser, grounding: nothing random in eval mode)
+once and only the particle GNN runs once per repeat; a group's metrics share its bootstrap draws;
+the ``predictions`` rows go to DuckDB as Arrow columns. A test pins the results to a
+straightforward reference (one full forward pass per repeat, one prediction scored at a time).
 
 Tables (docs/training.md): ``evaluation_runs``, ``evaluation_metrics``, ``predictions``, and
 ``prediction_attention`` (the soft parser's attention of repeat 0, for reports).
