@@ -1,23 +1,24 @@
-"""Benchmark ``evaluate``: tasks/s of the evaluation as it runs and of the path it replaced, in one run, and of the Ray backend.
+"""Benchmark ``evaluate``: tasks/s now beside the path it replaced, measured in one run, and on Ray.
 
 Usage: python benchmarks/evaluate.py [--workspace WS --ckpt RUN | --scenes 300] [--recipe pretrain]
        [--repeats 5] [--limit 0] [--ray-cpus 2] [--threads 0] [--no-ray]
 
 Without ``--workspace`` a temporary one is generated (``--scenes`` at 320x240) and the recipe is
 trained for ``--train-steps`` steps (evaluation speed does not depend on how well it places).
-Then, on the test split (features cached before anything is timed), three ways to the same
-metrics:
+Then, on the test split (features cached before anything is timed):
 
 * ``previous``: the path ``evaluate`` took before (kept here only, to measure against): one
   full forward pass per repeat (the parser and grounding again each time, the GNN's particles
   resampled with ``torch.gather``) and ``programs.scores`` once per prediction, then
-  ``summarise``;
-* ``local``: ``evaluate`` itself (``store=False``), each batch encoded once for all repeats,
-  split into its forward passes (``predict_repeats``), scoring (``score_repeats``) and
-  ``summarise`` (the bootstrap intervals); ``store_s`` is what writing the rows adds;
+  ``summarise``; forward passes, scoring and ``summarise`` timed apart;
+* ``current``: the same stages as ``evaluate`` runs them now: ``predict_repeats`` (each batch
+  encoded once for all repeats), ``score_repeats``, ``summarise``;
+* ``evaluate_call``: the whole ``evaluate(..., store=False)`` call (loading the checkpoint and
+  the examples included), and ``store_s``, what ``store_evaluation`` then takes (it writes the
+  evaluation into the workspace, as ``evaluate`` does; running again replaces it);
 * ``ray``: ``evaluate --backend ray`` on a Ray instance of ``--ray-cpus`` CPUs started here.
 
-The three are checked to give the same scores and metrics to the last bit. A task is one
+All are checked to give the same particles, scores and metrics to the last bit. A task is one
 example x one repeat. Prints one JSON object; CPU seconds are this process's (all threads) and
 are the figure to compare on a shared machine (for Ray, only the driver's are seen).
 """
@@ -70,6 +71,19 @@ def rates(tasks: int, wall: float, cpu: float) -> dict:
         "cpu_s": round(cpu, 2),
         "tasks_per_s": round(tasks / wall, 1),
         "tasks_per_cpu_s": round(tasks / cpu, 1) if cpu else None,
+    }
+
+
+def stages(
+    tasks: int, forward: tuple[float, float], scoring: tuple[float, float], summary: tuple[float, float]
+) -> dict:
+    """The rates of one path, each stage a (wall, CPU) pair: forward passes, scoring and
+    ``summarise`` together, then apart."""
+    return {
+        **rates(tasks, forward[0] + scoring[0] + summary[0], forward[1] + scoring[1] + summary[1]),
+        "forward": rates(tasks, *forward),
+        "scoring": rates(tasks, *scoring),
+        "summarise_s": round(summary[0], 2),
     }
 
 
@@ -145,17 +159,14 @@ def main() -> None:
         runs, forward_wall, forward_cpu = timed(predict_repeats, checkpoint, examples, seeds, batch, attention=True)
         scored, score_wall, score_cpu = timed(score_repeats, examples, runs)
         _, sum_wall, sum_cpu = timed(summarise, examples, scored, 0)
-        local, local_wall, local_cpu = timed(evaluate, workspace, ckpt, selection, args.repeats, batch_size=batch, store=False)
-        _, store_wall, store_cpu = timed(
-            store_evaluation, workspace, local, checkpoint, selection, examples, runs
+        local, local_wall, local_cpu = timed(
+            evaluate, workspace, ckpt, selection, args.repeats, batch_size=batch, store=False
         )
-        previous = {
-            "forward": rates(tasks, old_forward_wall, old_forward_cpu),
-            "scoring": rates(tasks, old_score_wall, old_score_cpu),
-            "summarise_s": round(old_sum_wall, 2),
-        }
-        old_wall = old_forward_wall + old_score_wall + old_sum_wall
-        previous = {**rates(tasks, old_wall, old_forward_cpu + old_score_cpu + old_sum_cpu), **previous}
+        _, store_wall, _ = timed(store_evaluation, workspace, local, checkpoint, selection, examples, runs)
+        previous = stages(
+            tasks, (old_forward_wall, old_forward_cpu), (old_score_wall, old_score_cpu), (old_sum_wall, old_sum_cpu)
+        )
+        current = stages(tasks, (forward_wall, forward_cpu), (score_wall, score_cpu), (sum_wall, sum_cpu))
         identical = all(
             np.array_equal(old_scored[name], local.scores[name]) and np.array_equal(scored[name], local.scores[name])
             for name in METRICS
@@ -180,15 +191,14 @@ def main() -> None:
         "particles": checkpoint.config.effective_eval_particles,
         "torch_threads": torch.get_num_threads(),
         "previous": previous,
-        "local": {
+        "current": current,
+        "speedup_wall": round(current["tasks_per_s"] / previous["tasks_per_s"], 2),
+        "speedup_cpu": round(current["tasks_per_cpu_s"] / previous["tasks_per_cpu_s"], 2),
+        "evaluate_call": {  # the whole call: loading the checkpoint and the examples included
             **rates(tasks, local_wall, local_cpu),
             "seconds_in_evaluate": round(local.seconds, 2),
-            "forward": rates(tasks, forward_wall, forward_cpu),
-            "scoring": rates(tasks, score_wall, score_cpu),
-            "summarise_s": round(sum_wall, 2),
             "store_s": round(store_wall, 2),
         },
-        "speedup_cpu": round((old_forward_cpu + old_score_cpu + old_sum_cpu) / (forward_cpu + score_cpu + sum_cpu), 2),
         "identical_to_previous": bool(identical and local.metrics == summarise(examples, old_scored, 0)),
     }
     if on_ray is not None:

@@ -21,8 +21,8 @@ from paragon.evaluation import (
     CONFIDENCE,
     Predictions,
     bootstrap_interval,
-    cell_of,
     category_of,
+    cell_of,
     colours_of,
     evaluate,
     placements_for,
@@ -504,7 +504,9 @@ def reference_predictions(checkpoint, examples, seed: int, batch_size: int) -> P
             for start in range(0, len(examples), batch_size):
                 chunk = examples[start : start + batch_size]
                 generator = torch.Generator().manual_seed(seed_for(seed, start))
-                out = model(collate(chunk, supervision=False), alpha=checkpoint.config.alpha(False), generator=generator)
+                out = model(
+                    collate(chunk, supervision=False), alpha=checkpoint.config.alpha(False), generator=generator
+                )
                 bounds = torch.tensor([ex.bounds for ex in chunk], dtype=torch.float64)
                 particles.append(denormalise(out.particles.double(), bounds[:, None, :]).numpy())
                 weights.append(out.log_weights.double().exp().numpy())
@@ -577,7 +579,8 @@ def test_evaluate_gives_the_straightforward_path_to_the_last_bit(ws: Workspace, 
             assert (metric.stats[name].ci_low, metric.stats[name].ci_high) == low_high
     with ws.connect(read_only=True) as con:
         stored = con.execute(
-            "SELECT repeat, instruction_id, task_id, seed, success, top1, placeable, particles, weights, best_x, best_y "
+            "SELECT repeat, instruction_id, task_id, seed, success, top1, placeable, particles, weights, best_x, "
+            "best_y "
             "FROM predictions WHERE eval_id = ? ORDER BY repeat, instruction_id",
             [result.eval_id],
         ).fetchall()
