@@ -10,6 +10,7 @@ task; scoring and storing stay on the driver, as locally.
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Sequence
 
 import numpy as np
@@ -19,7 +20,13 @@ from paragon.evaluation import Predictions, predict_repeats
 from paragon.training import Checkpoint
 from paragon_data.cluster import RETRIES, ray_session
 
-SHARD_BATCHES = 8  # batches per task: big enough to keep a worker busy, small enough to spread
+SHARD_BATCHES = 8  # batches per task at most: big enough to keep a worker busy, small enough to spread
+
+
+def shard_batches(n: int, batch_size: int, workers: int) -> int:
+    """Batches per shard: ``SHARD_BATCHES``, or fewer where that would leave some of the
+    cluster's ``workers`` without a shard (every repeat of a shard is one task)."""
+    return max(1, min(SHARD_BATCHES, math.ceil(math.ceil(n / batch_size) / max(workers, 1))))
 
 
 def shard_starts(n: int, batch_size: int, batches: int = SHARD_BATCHES) -> list[int]:
@@ -47,10 +54,11 @@ def predict_repeats_on_ray(
     """One ``Predictions`` per seed, as ``predict_repeats`` gives locally (repeat 0 with the
     parser's attention); ``on_batch(n)`` as each shard comes back, n its examples x seeds. GPU
     devices ask Ray for a GPU per task."""
-    starts = shard_starts(len(examples), batch_size)
-    stops = starts[1:] + [len(examples)]
     with ray_session(address) as ray:
         gpus = 0 if device == "cpu" else 1
+        workers = int(ray.cluster_resources().get("GPU" if gpus else "CPU", 1))
+        starts = shard_starts(len(examples), batch_size, shard_batches(len(examples), batch_size, workers))
+        stops = starts[1:] + [len(examples)]
         task = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=RETRIES)(predict_repeats)
         model = ray.put(checkpoint)
         refs = {

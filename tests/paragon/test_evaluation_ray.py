@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from paragon.data import DataSelection
 from paragon.evaluation import evaluate
-from paragon.evaluation_ray import SHARD_BATCHES, shard_starts
+from paragon.evaluation_ray import SHARD_BATCHES, shard_batches, shard_starts
 from paragon.training import train
 from paragon_data.cli import app
 from paragon_data.workspace import Workspace
@@ -44,6 +44,14 @@ def stored(ws: Workspace, eval_id: str) -> dict[str, list[tuple]]:
                 "SELECT * FROM prediction_attention WHERE eval_id = ? ORDER BY instruction_id", [eval_id]
             ).fetchall(),
         }
+
+
+def test_small_evaluations_are_cut_into_a_shard_per_worker() -> None:
+    assert shard_batches(10_000, 64, 2) == SHARD_BATCHES  # 157 batches: full shards keep 2 workers busy
+    assert shard_batches(123, 64, 2) == 1  # 2 batches: one shard each, not one shard for both
+    assert shard_batches(24, 1, 2) == SHARD_BATCHES and shard_batches(24, 1, 8) == 3
+    assert shard_batches(5, 64, 4) == 1 and shard_batches(5, 64, 0) == 1
+    assert shard_starts(123, 64, shard_batches(123, 64, 2)) == [0, 64]
 
 
 def test_shards_of_every_split_and_repeat_give_the_local_evaluation(ws, checkpoint, ray_cluster) -> None:
