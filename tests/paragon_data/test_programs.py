@@ -10,6 +10,7 @@ import pytest
 
 from paragon_data.programs import (
     COMP_STAR_SIGNATURES,
+    METRICS,
     Clause,
     Program,
     clause_margins,
@@ -17,6 +18,7 @@ from paragon_data.programs import (
     holds,
     placeable,
     program_margin,
+    repeat_scores,
     scores,
     signature_of,
     success,
@@ -469,3 +471,18 @@ def test_success_of_compositional_program() -> None:
     points = np.array([[-0.15, 0.0], [-0.3, 0.0], [0.15, 0.0]])  # both, left only, near only
     assert placeable(program, points, layout).tolist() == [True, False, False]
     assert placeable_weight(program, points, np.array([0.5, 0.25, 0.25]), layout) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("program", sample_programs())
+def test_repeat_scores_are_the_scores_of_each_set(program: Program) -> None:
+    """R particle sets scored at once give each set's ``scores`` to the last bit."""
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-0.6, 0.6, size=(5, 37, 2))
+    weights = rng.dirichlet(np.full(37, 0.3), size=5)
+    got = repeat_scores(program, points, weights, scene())
+    assert got.shape == (5, len(METRICS))
+    for r in range(5):
+        expected = scores(program, points[r], weights[r], scene())
+        assert tuple(got[r]) == (expected.success, expected.top1, expected.placeable)
+    with pytest.raises(ValueError, match="positive sum"):
+        repeat_scores(program, points, np.vstack([weights[:4], np.zeros((1, 37))]), scene())
