@@ -214,8 +214,15 @@ def scaled_mesh_file(path: str, mesh_scale: Vec3) -> str:
 
     The EGL renderer caches visual meshes by file name and ignores a second ``meshScale`` of
     the same file, so a small and a large block would render at one size. Each scaled copy has
-    its own name. Colours come from the catalog, so the materials are not needed.
+    its own name, made from the source file (path, size, mtime) and the scale, so a later
+    process finds the copy without re-reading the mesh. Colours come from the catalog, so the
+    materials are not needed.
     """
+    source = os.stat(path)
+    key = f"{os.path.abspath(path)}|{source.st_size}|{source.st_mtime_ns}|{mesh_scale!r}"
+    known = os.path.join(_mesh_folder(), "scaled-" + hashlib.sha256(key.encode()).hexdigest()[:16] + ".obj")
+    if os.path.exists(known):  # made by an earlier process: skip re-reading a large mesh
+        return known
     sx, sy, sz = mesh_scale
     out = []
     with open(path, encoding="utf-8", errors="replace") as handle:
@@ -225,13 +232,20 @@ def scaled_mesh_file(path: str, mesh_scale: Vec3) -> str:
                 out.append(f"v {x * sx:.6f} {y * sy:.6f} {z * sz:.6f}\n")
             elif not line.startswith(("mtllib", "usemtl")):
                 out.append(line)
-    return _cached_obj("".join(out))
+    return _cached_obj("".join(out), known)
 
 
-def _cached_obj(text: str) -> str:
-    """Store OBJ text once, named by its content hash, atomically, in a per-user temp folder."""
-    folder = os.path.join(tempfile.gettempdir(), f"paragon-meshes-{os.getuid()}")
-    path = os.path.join(folder, hashlib.sha256(text.encode()).hexdigest()[:16] + ".obj")
+def _mesh_folder() -> str:
+    return os.path.join(tempfile.gettempdir(), f"paragon-meshes-{os.getuid()}")
+
+
+def _cached_obj(text: str, path: str | None = None) -> str:
+    """Store OBJ text once, atomically, in a per-user temp folder; return its path.
+
+    The file is named by the text's hash unless ``path`` names it (by what it was made from).
+    """
+    folder = _mesh_folder()
+    path = path or os.path.join(folder, hashlib.sha256(text.encode()).hexdigest()[:16] + ".obj")
     if not os.path.exists(path):
         os.makedirs(folder, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")

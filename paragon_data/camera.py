@@ -10,6 +10,7 @@ calibrated camera observes). Conventions: pixel ``u`` grows to the right,
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import asdict, dataclass
@@ -47,34 +48,16 @@ class Camera:
         return np.array([[self.fx, 0.0, self.width / 2.0], [0.0, self.fx, self.height / 2.0], [0.0, 0.0, 1.0]])
 
     def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Unit vectors (right, down, forward) of the camera in world coordinates."""
-        forward = _unit(np.subtract(self.target, self.eye))
-        right = _unit(np.cross(forward, self.up))
-        down = np.cross(forward, right)
-        return right, down, forward
+        """Unit vectors (right, down, forward) of the camera in world coordinates (read-only)."""
+        return _axes(tuple(self.eye), tuple(self.target), tuple(self.up))
 
     def view_matrix(self) -> list[float]:
         """OpenGL view matrix (column-major), equal to ``pybullet.computeViewMatrix``."""
-        right, down, forward = self.axes()
-        up = -down
-        rot = np.stack([right, up, -forward])  # (3, 3) rows: camera x, y, z in world
-        m = np.eye(4)
-        m[:3, :3] = rot
-        m[:3, 3] = -rot @ np.asarray(self.eye, float)
-        return m.T.reshape(-1).tolist()
+        return list(_view_matrix(tuple(self.eye), tuple(self.target), tuple(self.up)))
 
     def projection_matrix(self) -> list[float]:
         """OpenGL projection matrix (column-major), equal to ``pybullet.computeProjectionMatrixFOV``."""
-        f = 1.0 / math.tan(math.radians(self.fov_deg) / 2.0)
-        aspect = self.width / self.height
-        n, fa = self.near, self.far
-        m = np.zeros((4, 4))
-        m[0, 0] = f / aspect
-        m[1, 1] = f
-        m[2, 2] = (fa + n) / (n - fa)
-        m[2, 3] = 2 * fa * n / (n - fa)
-        m[3, 2] = -1.0
-        return m.T.reshape(-1).tolist()
+        return list(_projection_matrix(self.fov_deg, self.width / self.height, self.near, self.far))
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """World points ``(N, 3)`` to pixels ``(N, 2)`` as (u, v)."""
@@ -165,6 +148,40 @@ def sample_camera(rng: np.random.Generator, width: int, height: int, jitter_m: f
         width=width,
         height=height,
     )
+
+
+# A scene renders its camera several times and projects with it often: the camera's axes and
+# matrices are computed once per pose (a millisecond of small numpy calls each time otherwise).
+@functools.lru_cache(maxsize=1024)
+def _axes(eye: tuple, target: tuple, up: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    forward = _unit(np.subtract(target, eye))
+    right = _unit(np.cross(forward, up))
+    down = np.cross(forward, right)
+    for axis in (right, down, forward):
+        axis.flags.writeable = False  # shared by every caller
+    return right, down, forward
+
+
+@functools.lru_cache(maxsize=1024)
+def _view_matrix(eye: tuple, target: tuple, up: tuple) -> tuple[float, ...]:
+    right, down, forward = _axes(eye, target, up)
+    rot = np.stack([right, -down, -forward])  # (3, 3) rows: camera x, y, z in world
+    m = np.eye(4)
+    m[:3, :3] = rot
+    m[:3, 3] = -rot @ np.asarray(eye, float)
+    return tuple(m.T.reshape(-1).tolist())
+
+
+@functools.lru_cache(maxsize=1024)
+def _projection_matrix(fov_deg: float, aspect: float, n: float, fa: float) -> tuple[float, ...]:
+    f = 1.0 / math.tan(math.radians(fov_deg) / 2.0)
+    m = np.zeros((4, 4))
+    m[0, 0] = f / aspect
+    m[1, 1] = f
+    m[2, 2] = (fa + n) / (n - fa)
+    m[2, 3] = 2 * fa * n / (n - fa)
+    m[3, 2] = -1.0
+    return tuple(m.T.reshape(-1).tolist())
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -39,7 +39,7 @@ from paragon_data.programs import Program, clause_margins, program_margin
 from paragon_data.relations import Frame, Layout
 from paragon_data.render import Box, boxes_from_segmentation, encode_image
 from paragon_data.scenes import WORKSPACE_BOUNDS, ScenePlan, sample_scene
-from paragon_data.sim import Simulator, View
+from paragon_data.sim import Simulator, View, WorldSource
 from paragon_data.tasks import (
     PROGRAM_RULES,
     available_references,
@@ -138,6 +138,7 @@ class Placement:
 
     centre: np.ndarray | None = None
     after: View | None = None
+    after_boxes: list[Box] = field(default_factory=list)
     unstable: int = 0  # rolled off its place or pushed a neighbour
     hidden: int = 0  # hid a reference or left an object too small in the after image
 
@@ -168,9 +169,10 @@ def place_target(
         shifted = np.linalg.norm(centres[others] - layout.centres[others], axis=1).max(initial=0.0)
         if shifted <= NEIGHBOUR_SHIFT_LIMIT and program_margin(program, centres[target], layout)[0] > 0:
             after = sim.render(plan.camera, plan.lighting)
-            if _readable(program, before, _boxes(after, bodies), config):
+            after_boxes = _boxes(after, bodies)
+            if _readable(program, before, after_boxes, config):
                 sim.discard(state)
-                placement.centre, placement.after = centres[target], after
+                placement.centre, placement.after, placement.after_boxes = centres[target], after, after_boxes
                 return placement
             placement.hidden += 1
         else:
@@ -206,7 +208,8 @@ def generate_scene(sim: Simulator, config: GenerateConfig, run_id: str, index: i
         return skip_result(run_id, index, "an object fell off the table while settling")
     poses = [sim.pose(b) for b in bodies]
     before = sim.render(plan.camera, plan.lighting)
-    before_pixels = pixel_counts(_boxes(before, bodies), len(bodies))
+    before_boxes = _boxes(before, bodies)
+    before_pixels = pixel_counts(before_boxes, len(bodies))
     if too_small(before_pixels, min_pixels(config)):
         return skip_result(run_id, index, f"an object shows under {min_pixels(config)} pixels in the before image")
     target = choose_target(rng, plan.objects)
@@ -225,11 +228,11 @@ def generate_scene(sim: Simulator, config: GenerateConfig, run_id: str, index: i
     ]
     rows["task_clauses"] = clause_rows(program, placed, layout, task_id)
     rows["images"], rows["boxes"] = [], []
-    views = {"before": (before, _boxes(before, bodies)), "after": (after, _boxes(after, bodies))}
+    views = {"before": (before, before_boxes), "after": (after, placement.after_boxes)}
     shares = dict(zip(views, visible_shares(*(pixel_counts(b, len(bodies)) for _, b in views.values()))))
     for phase, (view, boxes) in views.items():
         path = image_path(run_id, index, phase, config)
-        atomic_write_bytes(root / path, encode_image(view.rgb, config.image_format))
+        atomic_write_bytes(root / path, encode_image(view.rgba, config.image_format))
         rows["images"].append(image_row(view, phase, path, plan, task_id, scene_id, sim.renderer))
         rows["boxes"].extend(
             dict(image_id=f"{task_id}-{phase}", **box.__dict__, visible=shares[phase][box.obj_index]) for box in boxes
@@ -454,15 +457,25 @@ def block_results(config: GenerateConfig, run_id: str, root: Path, wanted: list[
     in one world built for the block: a scene's history is the same whichever worker runs it and
     whichever scenes were already stored. Scenes replayed only for that history are not handed on
     (their images are rewritten identically). ``resetSimulation`` would give the same guarantee
-    per scene, but the EGL plugin leaks about 4 MB per reset.
+    per scene, but the EGL plugin keeps about 4 MB per reset. The world comes from this
+    process's ``WorldSource``, so a worker running many blocks connects and probes EGL once.
     """
     first = wanted[0] - wanted[0] % config.scenes_per_world
     keep = set(wanted)
-    with Simulator(config.renderer) as sim:
-        for index in range(first, wanted[-1] + 1):
-            result = generate_scene(sim, config, run_id, index, root)
-            if index in keep:
-                yield result
+    sim = _world_source(config.renderer).fresh()
+    for index in range(first, wanted[-1] + 1):
+        result = generate_scene(sim, config, run_id, index, root)
+        if index in keep:
+            yield result
+
+
+_WORLD_SOURCES: dict[str, WorldSource] = {}  # per renderer, for the life of this process
+
+
+def _world_source(renderer: str) -> WorldSource:
+    if renderer not in _WORLD_SOURCES:
+        _WORLD_SOURCES[renderer] = WorldSource(renderer)
+    return _WORLD_SOURCES[renderer]
 
 
 def _work(wanted: list[int]) -> None:

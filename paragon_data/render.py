@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 IMAGE_FORMATS = ("jpg", "png")
-JPEG_QUALITY = 95  # about 1.5 ms per 640x480 image; PNG (lossless) takes 10-20 ms
+JPEG_QUALITY = 95  # about 1.2 ms per 640x480 image; PNG (lossless) takes about 14 ms
 PNG_COMPRESSION = 1
 
 
@@ -39,14 +39,18 @@ def boxes_from_segmentation(segmentation: np.ndarray, body_ids: Sequence[int]) -
     return boxes
 
 
-def encode_image(rgb: np.ndarray, image_format: str) -> bytes:
-    """JPEG or PNG bytes of an RGB image ``(H, W, 3)`` uint8."""
+def encode_image(image: np.ndarray, image_format: str) -> bytes:
+    """JPEG or PNG bytes of an RGB ``(H, W, 3)`` or RGBA ``(H, W, 4)`` uint8 image (alpha dropped).
+
+    A renderer's contiguous RGBA buffer converts in a third of the time of its strided RGB view.
+    """
     params = (
         [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
         if image_format == "jpg"
         else [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]
     )
-    ok, data = cv2.imencode(f".{image_format}", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
+    to_bgr = cv2.COLOR_RGBA2BGR if image.shape[-1] == 4 else cv2.COLOR_RGB2BGR
+    ok, data = cv2.imencode(f".{image_format}", cv2.cvtColor(image, to_bgr), params)
     if not ok:
         raise RuntimeError(f"OpenCV could not encode the image as {image_format}")
     return data.tobytes()

@@ -23,6 +23,7 @@ from paragon_data.catalog import ObjectSpec
 
 TIMESTEP = 1.0 / 240.0
 SETTLE_CHECK_EVERY = 8  # steps between rest checks
+WORLDS_PER_CLIENT = 16  # worlds one client serves before a new one replaces it (EGL keeps ~4 MB a world)
 
 
 @dataclass(frozen=True)
@@ -35,11 +36,17 @@ class Lighting:
 
 @dataclass
 class View:
-    """One rendered view: ``rgb`` (H, W, 3) uint8, ``segmentation`` (H, W) body ids (-1: background)."""
+    """One rendered view: ``rgba`` (H, W, 4) uint8 as PyBullet returns it (alpha 255),
+    ``segmentation`` (H, W) body ids (-1: background)."""
 
-    rgb: np.ndarray
+    rgba: np.ndarray
     segmentation: np.ndarray
     milliseconds: float
+
+    @property
+    def rgb(self) -> np.ndarray:
+        """The colour channels ``(H, W, 3)`` (a strided view of ``rgba``)."""
+        return self.rgba[:, :, :3]
 
 
 class Simulator:
@@ -85,6 +92,16 @@ class Simulator:
         ok = bool((np.asarray(seg) == body).any())
         p.resetSimulation(physicsClientId=self.client)
         return ok
+
+    def new_world(self) -> None:
+        """Empty the world completely (``resetSimulation``): bodies, shapes, contact caches, ids.
+
+        A world started this way is the same whichever worlds this client held before, so a
+        block of scenes may run on a client that served other blocks (``WorldSource``).
+        """
+        p.resetSimulation(physicsClientId=self.client)
+        self.factory.forget()
+        self.table = -1
 
     def reset(self, table_rgba: tuple[float, float, float, float]) -> None:
         """Empty the table of objects (loading the table the first time) and tint it ``table_rgba``.
@@ -168,9 +185,9 @@ class Simulator:
             shadow=1,
             physicsClientId=self.client,
         )
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+        rgba = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
         segmentation = np.asarray(seg, dtype=np.int32).reshape(height, width)
-        return View(rgb=rgb, segmentation=segmentation, milliseconds=(time.perf_counter() - start) * 1000.0)
+        return View(rgba=rgba, segmentation=segmentation, milliseconds=(time.perf_counter() - start) * 1000.0)
 
     def close(self) -> None:
         if p.isConnected(self.client):
@@ -181,3 +198,32 @@ class Simulator:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class WorldSource:
+    """Fresh worlds for blocks of scenes from one long-lived client.
+
+    Connecting a client and loading and probing the EGL plugin costs about half a second, as
+    much as rendering eight images; a worker that runs many blocks keeps its client and starts
+    each block with ``Simulator.new_world``. The EGL plugin keeps some graphics of every reset
+    world, so after ``WORLDS_PER_CLIENT`` worlds the client is replaced by a new one.
+    """
+
+    def __init__(self, renderer: str = "auto") -> None:
+        self.renderer = renderer
+        self.sim: Simulator | None = None
+        self.worlds = 0
+
+    def fresh(self) -> Simulator:
+        """A simulator holding an empty world, its table not loaded yet."""
+        if self.sim is None or self.worlds >= WORLDS_PER_CLIENT:
+            self.close()
+            self.sim = Simulator(self.renderer)
+        self.sim.new_world()
+        self.worlds += 1
+        return self.sim
+
+    def close(self) -> None:
+        if self.sim is not None:
+            self.sim.close()
+        self.sim, self.worlds = None, 0
