@@ -7,14 +7,17 @@ Prints one JSON object with, from the same run:
 * ``full``: ``run_generation`` with ``--workers`` processes: pairs/s by the wall clock and by
   CPU time (this process and its workers), renders per pair, peak resident memory (this process
   and its workers, sampled every 50 ms);
+* ``share_of_render_limit``: full generation's pairs/s by CPU over the render-only limit, the
+  figure that holds on a shared machine (1.0: everything but rendering costs nothing);
 * ``render_limit``: the pairs/s that rendering alone allows: one settled scene of the run
   rendered ``--renders`` times, two renders per pair, ``--workers`` renderers at once (from the
   CPU time of one render, so the figure does not move with the machine's other load);
 * ``breakdown``: CPU seconds per stage for ``--profile-scenes`` scenes in this process, one
   block at a time: physics settling (``Simulator.settle``), placement sampling (scenes,
   programs and feasible points), rendering (``Simulator.render``), image encoding, writing
-  (image files and the DuckDB commits), building worlds (the simulator, the table, loading
-  bodies), and the rest (boxes, visibility, poses, text).
+  (image files and the DuckDB commits), building worlds (the client and its EGL plugin, once
+  per process; a fresh world, the table and the bodies per block and scene), and the rest
+  (boxes, visibility, poses, text, saving and restoring states).
 
 CPU time is the measure to compare across runs on a shared machine; wall time is printed too.
 """
@@ -50,7 +53,7 @@ from paragon_data.sim import Simulator
 from paragon_data.workspace import init_workspace
 
 STAGES = {  # stage: (object, attribute) wrapped by a CPU timer
-    "building": [(Simulator, "__init__"), (Simulator, "reset"), (Simulator, "spawn")],
+    "building": [(Simulator, "__init__"), (Simulator, "new_world"), (Simulator, "reset"), (Simulator, "spawn")],
     "settling": [(Simulator, "settle")],
     "sampling": [(generate, "sample_scene"), (generate, "sample_program"), (generate, "feasible_placements")],
     "rendering": [(Simulator, "render")],
@@ -191,15 +194,18 @@ def main() -> None:
             image_width=args.width,
             image_height=args.height,
         )
+        full = full_generation(config, args.scenes, args.workers, base)  # first: its peak memory is its own
         with native_output_to(base / "native.log"):  # PyBullet and EGL print from C
             limit = render_limit(config, args.renders, args.workers)
             stages = breakdown(config, args.profile_scenes, base)
+        by_cpu = full["pairs_per_second_by_cpu"]
         result = {
             "benchmark": "generate",
             "scenes": args.scenes,
             "workers": args.workers,
             "resolution": f"{args.width}x{args.height}",
-            "full": full_generation(config, args.scenes, args.workers, base),
+            "full": full,
+            "share_of_render_limit": round(by_cpu / limit["pairs_per_second"], 2) if by_cpu else None,
             "render_limit": limit,
             "breakdown": stages,
             "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "load": os.getloadavg()},

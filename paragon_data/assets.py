@@ -500,8 +500,12 @@ def _urdf_recipe(rel_path: str, scale: float) -> _Recipe:
     return _Recipe(collision, visual, round_rolling=is_ball)
 
 
+@functools.lru_cache(maxsize=None)
 def _recipe(shape: str, scale: float) -> _Recipe:
-    """Dispatch a spec's ``shape`` key to the URDF parser or a procedural builder."""
+    """Dispatch a spec's ``shape`` key to the URDF parser or a procedural builder.
+
+    Made once per process and ``(shape, scale)``: every world of a worker builds its shapes
+    from the same recipe (which nothing modifies)."""
     family, _, name = shape.partition(":")
     if family == "urdf":
         return _urdf_recipe(name, scale)

@@ -19,6 +19,7 @@ seen relations.
 
 from __future__ import annotations
 
+import functools
 import json
 from collections import Counter
 from dataclasses import dataclass
@@ -50,6 +51,12 @@ def signature_of(relations: list[str] | tuple[str, ...]) -> str:
 def contains_comp_star(relations: list[str] | tuple[str, ...]) -> bool:
     """Whether the relations hold a held-out signature as a sub-multiset (the signature itself
     or a longer program around it)."""
+    return _holds_comp_star(tuple(sorted(relations)))
+
+
+@functools.lru_cache(maxsize=None)
+def _holds_comp_star(relations: tuple[str, ...]) -> bool:
+    """``contains_comp_star`` of sorted relations, once per multiset (sampling asks thousands of times)."""
     counts = Counter(relations)
     return any(not Counter(s.split("+")) - counts for s in COMP_STAR_SIGNATURES)
 
