@@ -5,8 +5,8 @@ Usage: python benchmarks/generate.py [--scenes 200] [--workers 2] [--width 640 -
 Prints one JSON object with, from the same run:
 
 * ``full``: ``run_generation`` with ``--workers`` processes: pairs/s by the wall clock and by
-  CPU time (this process and its workers), renders per pair, peak resident memory (this process
-  and its workers, sampled every 50 ms);
+  CPU time (this process and its workers, less the memory sampler's own), renders per pair,
+  peak resident memory (this process and its workers, sampled every 50 ms);
 * ``share_of_render_limit``: full generation's pairs/s by CPU over the render-only limit, the
   figure that holds on a shared machine (1.0: everything but rendering costs nothing);
 * ``render_limit``: the pairs/s that rendering alone allows: one settled scene of the run
@@ -42,6 +42,7 @@ from paragon_data.generate import (
     COMMIT_SCENES,
     PendingRows,
     block_results,
+    close_worlds,
     insert_rows,
     run_generation,
     run_id_for,
@@ -74,9 +75,9 @@ def full_generation(config, scenes: int, workers: int, base: Path) -> dict:
     memory.start()
     cpu = cpu_seconds()
     summary = run_generation(workspace, config, scenes, workers)
-    cpu = cpu_seconds() - cpu
     memory.stop.set()
     memory.join()
+    cpu = cpu_seconds() - cpu - memory.cpu_seconds  # the run's CPU, not the memory sampler's
     with workspace.connect(read_only=True) as con:
         images, tasks, render_ms = con.execute(
             "SELECT count(*), count(DISTINCT task_id), median(render_ms) FROM images"
@@ -198,6 +199,7 @@ def main() -> None:
         with native_output_to(base / "native.log"):  # PyBullet and EGL print from C
             limit = render_limit(config, args.renders, args.workers)
             stages = breakdown(config, args.profile_scenes, base)
+            close_worlds()  # its goodbye goes to the log, not into the JSON
         by_cpu = full["pairs_per_second_by_cpu"]
         result = {
             "benchmark": "generate",

@@ -21,16 +21,22 @@ def tree_rss() -> int:
 
 
 class PeakMemory(threading.Thread):
-    """Samples ``tree_rss`` every 50 ms until ``stop`` is set; ``peak`` is the largest seen."""
+    """Samples ``tree_rss`` every 50 ms until ``stop`` is set; ``peak`` is the largest seen.
+
+    A sample walks the process tree (about 5 ms of CPU); ``cpu_seconds`` is what the sampling
+    has cost, for a benchmark to take out of the CPU time it reports.
+    """
 
     def __init__(self) -> None:
         super().__init__(daemon=True)
         self.peak = 0
+        self.cpu_seconds = 0.0
         self.stop = threading.Event()
 
     def run(self) -> None:
         while not self.stop.is_set():
             self.peak = max(self.peak, tree_rss())
+            self.cpu_seconds = time.thread_time()
             time.sleep(0.05)
 
     def reset(self) -> None:

@@ -478,6 +478,14 @@ def _world_source(renderer: str) -> WorldSource:
     return _WORLD_SOURCES[renderer]
 
 
+def close_worlds() -> None:
+    """Disconnect the simulators ``block_results`` keeps in this process (they last until it
+    exits otherwise): for a long-lived process that generated in-process and is done."""
+    for source in _WORLD_SOURCES.values():
+        source.close()
+    _WORLD_SOURCES.clear()
+
+
 def _work(wanted: list[int]) -> None:
     """Pool task: one block's scenes, each put on the worker's ``finished`` queue when done."""
     config, run_id, root, finished = (_WORKER[k] for k in ("config", "run_id", "root", "finished"))

@@ -10,7 +10,8 @@ import pybullet as p
 import pybullet_data
 import pytest
 
-from paragon_data.assets import SPAWN_CLEARANCE, BodyFactory, lathe_mesh, procedural_shapes
+from paragon_data import assets
+from paragon_data.assets import SPAWN_CLEARANCE, BodyFactory, lathe_mesh, procedural_shapes, scaled_mesh_file
 from paragon_data.catalog import CATALOG, KINDS, PALETTE, colour, spec
 
 HZ = 240
@@ -284,3 +285,24 @@ def test_pushed_bodies_come_to_rest(name):
         assert _aabb(body, cid)[0][2] == pytest.approx(top, abs=0.01)
     finally:
         p.disconnect(cid)
+
+
+def test_a_scaled_mesh_is_found_again_by_a_later_process_without_reading_its_source(tmp_path, monkeypatch):
+    """The scaled copy is named by its source and scale: a process that did not make it (no
+    in-memory cache) finds it without parsing the mesh again; a changed source gets a new copy."""
+    source = tmp_path / "part.obj"
+    source.write_text("mtllib part.mtl\nv 1 2 3\nusemtl red\nf 1 1 1\n")
+    made = scaled_mesh_file(str(source), (2.0, 1.0, 0.5))
+    with open(made, encoding="utf-8") as handle:
+        assert handle.read() == "v 2.000000 2.000000 1.500000\nf 1 1 1\n"
+
+    def unreadable(*args, **kwargs):
+        raise AssertionError("the source mesh was read again")
+
+    scaled_mesh_file.cache_clear()  # as in a new worker process
+    monkeypatch.setattr(assets, "open", unreadable, raising=False)
+    assert scaled_mesh_file(str(source), (2.0, 1.0, 0.5)) == made
+    monkeypatch.undo()
+    source.write_text("v 1 1 1\nf 1 1 1\n")
+    scaled_mesh_file.cache_clear()
+    assert scaled_mesh_file(str(source), (2.0, 1.0, 0.5)) != made

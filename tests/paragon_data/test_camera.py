@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import pybullet as p
 
 from paragon_data.camera import TABLE_TOP_Z, sample_camera
@@ -53,3 +54,13 @@ def test_a_disc_on_the_table_is_found_from_its_box() -> None:
     assert centres.shape == (2, 2) and radii.shape == (2,)
     assert np.linalg.norm(centres, axis=-1).max() < 0.004 and np.abs(radii - truth).max() < 0.004
     assert radii[1] > radii[0]
+
+
+def test_matrices_and_axes_handed_out_cannot_change_the_camera() -> None:
+    """The camera computes its matrices once; a caller changing what it got changes nothing."""
+    camera = sample_camera(np.random.default_rng(3), 64, 48, 0.02, 2.0)
+    view, projection = camera.view_matrix(), camera.projection_matrix()
+    view[0], projection[0] = 99.0, 99.0
+    assert camera.view_matrix()[0] != 99.0 and camera.projection_matrix()[0] != 99.0
+    with pytest.raises(ValueError):
+        camera.axes()[0][0] = 99.0
