@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import pybullet as p
+import pytest
 
 from paragon_data.camera import TABLE_TOP_Z, sample_camera
 
