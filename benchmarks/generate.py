@@ -15,9 +15,10 @@ Prints one JSON object with, from the same run:
 * ``breakdown``: CPU seconds per stage for ``--profile-scenes`` scenes in this process, one
   block at a time: physics settling (``Simulator.settle``), placement sampling (scenes,
   programs and feasible points), rendering (``Simulator.render``), image encoding, writing
-  (image files and the DuckDB commits), building worlds (the client and its EGL plugin, once
-  per process; a fresh world, the table and the bodies per block and scene), and the rest
-  (boxes, visibility, poses, text, saving and restoring states).
+  (image files and the DuckDB commits), starting a simulator (the client and its EGL plugin:
+  once per worker process, here once), building worlds (a fresh world and the table per block,
+  the bodies per scene), and the rest (boxes, visibility, poses, text, saving and restoring
+  states).
 
 CPU time is the measure to compare across runs on a shared machine; wall time is printed too.
 """
@@ -54,7 +55,8 @@ from paragon_data.sim import Simulator
 from paragon_data.workspace import init_workspace
 
 STAGES = {  # stage: (object, attribute) wrapped by a CPU timer
-    "building": [(Simulator, "__init__"), (Simulator, "new_world"), (Simulator, "reset"), (Simulator, "spawn")],
+    "starting": [(Simulator, "__init__")],  # a client and its EGL plugin: once per worker (per 16 worlds)
+    "building": [(Simulator, "new_world"), (Simulator, "reset"), (Simulator, "spawn")],
     "settling": [(Simulator, "settle")],
     "sampling": [(generate, "sample_scene"), (generate, "sample_program"), (generate, "feasible_placements")],
     "rendering": [(Simulator, "render")],
