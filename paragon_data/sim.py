@@ -43,11 +43,6 @@ class View:
     segmentation: np.ndarray
     milliseconds: float
 
-    @property
-    def rgb(self) -> np.ndarray:
-        """The colour channels ``(H, W, 3)`` (a strided view of ``rgba``)."""
-        return self.rgba[:, :, :3]
-
 
 class Simulator:
     """A PyBullet client holding one tabletop scene at a time."""
