@@ -23,7 +23,7 @@ from paragon_data.catalog import ObjectSpec
 
 TIMESTEP = 1.0 / 240.0
 SETTLE_CHECK_EVERY = 8  # steps between rest checks
-WORLDS_PER_CLIENT = 16  # worlds one client serves before a new one replaces it (EGL keeps ~4 MB a world)
+WORLDS_PER_CLIENT = 16  # worlds one client serves before a new one replaces it (EGL keeps 5-7 MB a world)
 
 
 @dataclass(frozen=True)
