@@ -1,0 +1,58 @@
+"""The shipped model's behaviour, pinned: a tiny copy of the shipped recipe trained with a fixed
+seed gives the same losses, weights and evaluation figures as when these numbers were recorded.
+
+A refactoring of the model or the training code must keep them (a change that is meant to alter
+them re-records them and says why in its commit). The figures hold for the CPU torch build of
+the project's set-up (ops are deterministic on one thread); weights are compared through their
+per-tensor sums, to a relative 1e-5.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from paragon.data import DataSelection
+from paragon.evaluation import evaluate
+from paragon.training import DataRecipe, Recipe, TrainConfig, load_checkpoint, load_recipe, train
+from paragon_data.workspace import Workspace
+from tests.paragon.workspaces import copy_workspace, generated_source, tiny_model
+
+# Recorded on main before the restructuring of issue #31 (tiny shipped recipe, seed 5, 4 steps).
+LOSSES = [53.319644927978516, 40.584564208984375, 53.17567443847656, 32.336246490478516]
+SUCCESS = {"overall:all": 0.21707000307194396, "category:comp": 0.3496092199082882,
+           "category:comp*": 0.26413903975765396, "category:single": 0.0973311673905745}  # fmt: skip
+WEIGHT_SUM = 6146.401450171823  # the sum of |w| over every weight tensor
+
+
+@pytest.fixture(scope="module")
+def ws(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
+    base = tmp_path_factory.getbasetemp()
+    return copy_workspace(generated_source(base), tmp_path_factory.mktemp("behaviour") / "ws")
+
+
+def pinned_recipe(clip: Path) -> Recipe:
+    """The shipped recipe's model at the unit tests' sizes, four steps of four examples."""
+    model = {**load_recipe("pretrain").model_config().to_dict(), **tiny_model(clip, eval_particles=16)}
+    train = TrainConfig(
+        max_steps=4, batch_size=4, log_every=1, checkpoint_every=4, warmup_steps=0, keep_checkpoints=0, seed=5
+    )
+    return Recipe(name="pinned", data=DataRecipe(), train=train, model=model)
+
+
+@pytest.mark.slow
+def test_the_same_seed_and_recipe_give_the_recorded_losses_weights_and_figures(ws: Workspace, clip: Path) -> None:
+    result = train(ws, pinned_recipe(clip), progress=False)
+    with ws.connect(read_only=True) as con:
+        losses = [r[0] for r in con.execute(
+            "SELECT loss FROM training_log WHERE run_id = ? ORDER BY step", [result.run_id]
+        ).fetchall()]  # fmt: skip
+    weights = load_checkpoint(result.checkpoint).model.state_dict()
+    weight_sum = sum(float(v.double().abs().sum()) for v in weights.values() if v.is_floating_point())
+    figures = evaluate(ws, result.checkpoint, DataSelection(split="test"), repeats=2, seed=1, store=False)
+    success = {f"{m.group_kind}:{m.group_name}": m.success for m in figures.metrics}
+    assert losses == pytest.approx(LOSSES, rel=1e-5)
+    assert weight_sum == pytest.approx(WEIGHT_SUM, rel=1e-5)
+    assert {k: success[k] for k in SUCCESS} == pytest.approx(SUCCESS, abs=1e-6)
