@@ -1,0 +1,24 @@
+"""Checkpoints made by earlier versions of the code still load and compute what they did."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from paragon.training import load_checkpoint
+from tests.paragon.factories import make_batch
+
+# A tiny copy of the shipped recipe trained four steps by the code before the restructuring of
+# issue #31 (its optimiser state left out to keep the file small).
+MAIN_CHECKPOINT = Path(__file__).parents[1] / "fixtures" / "checkpoints" / "main-shipped-tiny.pt"
+
+
+def test_a_checkpoint_of_the_code_before_the_restructuring_loads_and_predicts_as_it_did() -> None:
+    checkpoint = load_checkpoint(MAIN_CHECKPOINT)
+    with torch.no_grad():
+        out = checkpoint.model(make_batch(checkpoint.config), generator=torch.Generator().manual_seed(0))
+    assert float(out.particles.double().sum()) == pytest.approx(-4.06384759163484, rel=1e-5)
+    mean = (out.log_weights.double().exp() * out.particles.double().sum(-1)).sum()
+    assert float(mean) == pytest.approx(-0.19971041529830302, rel=1e-5)
