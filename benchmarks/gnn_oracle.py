@@ -54,7 +54,7 @@ EMBED = 64  # the relation names' embedding width (stands in for word_dim)
 # The recipe's [model] fields that shape the GNN (the rest is language and vision).
 GNN_FIELDS = (
     "num_particles", "eval_particles", "gnn_iters", "particle_dim", "particle_init_std", "anchored_decoder",
-    "scene_observation", "free_space", "free_space_temperature", "free_space_eval_temperature",
+    "free_space", "free_space_temperature", "free_space_eval_temperature",
     "free_space_sampling", "alpha_train", "alpha_eval", "sigma", "relation_factor", "relation_factor_weight",
     "particles", "resampling", "between_factor",
 )  # fmt: skip

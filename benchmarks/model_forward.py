@@ -1,8 +1,8 @@
 """Benchmark the ParaGon model: forward + backward + Adam step, samples per second.
 
 Usage: python benchmarks/model_forward.py [--batch-size 32] [--threads 2] [--steps 6] [--warmup 2]
-Prints one JSON object: for the CPU-sized config (K=32, T=8, D=128) and the paper's (K=100,
-T=16, D=128), with the crop CNN trained in the model (the offline default) and with cached
+Prints one JSON object: for the paper's model (finetune/paper.toml) at K=32, T=8, D=128 and at
+its own K=100, T=16, D=128, with the crop CNN trained in the model (the offline default) and with cached
 frozen crop features, the median step time and samples per second; also the machine's matmul
 speed before and after, and its load, since a shared machine's numbers vary severalfold. Batches are fabricated with
 the interface's shapes: 16 tokens (MiniLM's 384-d vectors), 8 objects, 32 px crops.
@@ -16,6 +16,7 @@ import os
 import platform
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -24,7 +25,9 @@ from paragon.configuration_paragon import ParagonConfig
 from paragon.losses import paragon_loss
 from paragon.modeling_paragon import ParagonModel
 from paragon.parsing import DEP_LABELS, POS_TAGS, Parse, batch_parses
+from paragon.training import load_recipe
 
+PAPER_RECIPE = Path(__file__).resolve().parents[1] / "finetune" / "paper.toml"
 SETTINGS = {
     "cpu": {"num_particles": 32, "gnn_iters": 8, "particle_dim": 128},
     "paper": {"num_particles": 100, "gnn_iters": 16, "particle_dim": 128},
@@ -109,7 +112,8 @@ def main() -> None:
     gflops_before = matmul_gflops()
     for name, overrides in SETTINGS.items():
         for vision in ("crop_cnn", "cached"):
-            config = ParagonConfig(**overrides, vision_encoder="crop_cnn" if vision == "crop_cnn" else "clip")
+            vision_encoder = "crop_cnn" if vision == "crop_cnn" else "clip"
+            config = load_recipe(PAPER_RECIPE).model_config().replace(**overrides, vision_encoder=vision_encoder)
             if vision == "cached":
                 config = config.replace(visual_dim=512)  # CLIP ViT-B/32's crop embedding
             batch = fabricate(config, args.batch_size, args.tokens, args.objects)

@@ -1,9 +1,12 @@
 """ParagonConfig: every number of the ParaGon model in one frozen, validated dataclass.
 
-Defaults are the paper's numbers (ARCHITECTURE.md, "Model facts") with the offline encoders
-(MiniLM text, a crop CNN trained with the model). A CPU recipe overrides the particle count and
-the iteration count (``num_particles``, ``gnn_iters``); a recipe file stores the overrides and a
-checkpoint stores ``to_dict()`` so a run is reproducible from it.
+The defaults are the shipped model, the one ``finetune/pretrain.toml`` trains: the paper's
+architecture (ARCHITECTURE.md, "Model facts") with the offline encoders (MiniLM text, a crop CNN
+trained with the model), sized for a CPU (K = 16 particles, T = 4 iterations, D = 64), with the
+program supervision and the factors docs/model.md describes. ``finetune/paper.toml`` sets the
+paper's configuration (K = 100, T = 16, D = 128, none of our additions) for the ablation table.
+A recipe file stores overrides of these defaults and a checkpoint stores ``to_dict()``, so a run
+is reproducible from it.
 """
 
 from __future__ import annotations
@@ -12,12 +15,8 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from paragon.parsing import TREE_STEPS
-
 TEXT_ENCODERS = ("minilm", "clip")
 VISION_ENCODERS = ("crop_cnn", "clip")
-AGGREGATIONS = ("max", "sum", "mean")
-OBJECT_ATTENTIONS = ("slot", "mha")
 
 
 @dataclass(frozen=True)
@@ -46,20 +45,15 @@ class ParagonConfig:
 
     # Soft parsing.
     struct_dim: int = 64
-    position_encoding: bool = True
     parser_words: bool = False  # the MPNN's node features also read the words (added by fine-tuning)
     mpnn_layers: int = 5
-    mpnn_aggr: str = "max"
     num_slots: int = 4
     slot_iters: int = 3
-    subject_slot: bool = False  # the subject competes with the slots for tokens (ours, docs/model.md)
+    subject_slot: bool = True  # the subject competes with the slots for tokens (ours, docs/model.md)
     attn_heads: int = 8
-    object_attention: str = "slot"
     recovery_hidden: int = 256
     recovery_weight: float = 10.0
     relation_adapter: int = 0  # hidden width of the residual adapter on relation phrases; 0: none
-    relation_binding: bool = False  # relation attention biased by the tree path from the slot's object words
-    binding_steps: int = 3  # ... which tells apart paths of up to this many steps up and down
 
     # Grounding.
     ground_dim: int = 256
@@ -68,33 +62,31 @@ class ParagonConfig:
     grounding_position: bool = False  # a phrase-dependent term on the objects' places ("the bowl on the left")
 
     # Particle mean-field GNN.
-    num_particles: int = 100
-    eval_particles: int = 0  # K in eval mode; 0: num_particles (the network is per particle)
-    eval_exclude_subject: bool = False  # eval mode: a slot's belief leaves out the object the subject grounds
-    eval_close_duplicates: bool = False  # eval mode: a slot grounding a surer slot's object closes its gate
-    gnn_iters: int = 16
-    particle_dim: int = 128
+    num_particles: int = 16
+    eval_particles: int = 100  # K in eval mode; 0: num_particles (the network is per particle)
+    eval_exclude_subject: bool = True  # eval mode: a slot's belief leaves out the object the subject grounds
+    eval_close_duplicates: bool = True  # eval mode: a slot grounding a surer slot's object closes its gate
+    gnn_iters: int = 4
+    particle_dim: int = 64
     particle_init_std: float = 0.2
-    anchored_decoder: bool = False
-    scene_observation: bool = False
-    free_space: bool = False
+    anchored_decoder: bool = True  # particles are offsets from the references they observe
+    free_space: bool = True  # placements on an object or off the table lose their weight
     eval_free_space: bool = True  # eval mode: the free-space factor weighs placements (false: off, an ablation)
     free_space_temperature: float = 0.005  # m: the softness of the free-space factor's edges
-    free_space_eval_temperature: float = 0.0  # m, in eval mode; 0: free_space_temperature
-    free_space_sampling: float = 0.0  # eval: std (normalised) of the kernel placements are drawn from; 0: off
-    relation_factor: bool = False  # a learnt pairwise factor on each reference's offset reweighs the placements
-    between_factor: bool = False  # ... and a learnt factor on each pair of slots naming "between" (ours)
+    free_space_eval_temperature: float = 0.0005  # m, in eval mode; 0: free_space_temperature
+    free_space_sampling: float = 0.045  # eval: std (normalised) of the kernel placements are drawn from; 0: off
+    relation_factor: bool = True  # a learnt pairwise factor on each reference's offset reweighs the placements
+    between_factor: bool = True  # ... and a learnt factor on each pair of slots naming "between" (ours)
     alpha_train: float = 0.5
     alpha_eval: float = 1.0
 
     # Loss.
     sigma: float = 0.12
     subject_weight: float = 1.0
-    reference_weight: float = 1.0
+    reference_weight: float = 3.0
     relation_weight: float = 1.0
-    phrase_spread_weight: float = 0.0  # the object phrases' tree spread J_spread (0: off; ours)
-    phrase_weight: float = 0.0  # the template phrases' supervision J_phrase (0: off; ours)
-    relation_factor_weight: float = 0.0  # the relation factor taught the relations' geometry J_factor (0: off; ours)
+    phrase_weight: float = 1.0  # the template phrases' supervision J_phrase (0: off; ours)
+    relation_factor_weight: float = 3.0  # the relation factor taught the relations' geometry J_factor (0: off; ours)
 
     # Ablation switches (paper, Table "Ablation Study") and the optional supervision terms, all
     # read from the task's program: the subject's cross-entropy (paper), and the reference
@@ -103,15 +95,13 @@ class ParagonConfig:
     soft_parsing: bool = True
     particles: bool = True
     resampling: bool = True
-    subject_supervision: bool = False
-    reference_supervision: bool = False
-    relation_supervision: bool = False
+    subject_supervision: bool = True
+    reference_supervision: bool = True
+    relation_supervision: bool = True
 
     def __post_init__(self) -> None:
         _choice("text_encoder", self.text_encoder, TEXT_ENCODERS)
         _choice("vision_encoder", self.vision_encoder, VISION_ENCODERS)
-        _choice("mpnn_aggr", self.mpnn_aggr, AGGREGATIONS)
-        _choice("object_attention", self.object_attention, OBJECT_ATTENTIONS)
         if not self.spacy_model:
             raise ValueError("spacy_model must name a spaCy pipeline")
         for name in (
@@ -136,8 +126,6 @@ class ParagonConfig:
             raise ValueError(f"crop_padding must be >= 0, got {self.crop_padding}")
         if not self.crop_cnn_channels or any(c < 1 for c in self.crop_cnn_channels):
             raise ValueError(f"crop_cnn_channels must be positive, got {self.crop_cnn_channels}")
-        if not isinstance(self.binding_steps, int) or not 1 <= self.binding_steps <= TREE_STEPS:
-            raise ValueError(f"binding_steps must be an integer in [1, {TREE_STEPS}], got {self.binding_steps!r}")
         if self.struct_dim % self.attn_heads:
             raise ValueError(f"struct_dim ({self.struct_dim}) must be divisible by attn_heads ({self.attn_heads})")
         for name in ("alpha_train", "alpha_eval"):
@@ -148,7 +136,6 @@ class ParagonConfig:
             "subject_weight",
             "reference_weight",
             "relation_weight",
-            "phrase_spread_weight",
             "phrase_weight",
             "relation_factor_weight",
         )
@@ -201,9 +188,10 @@ class ParagonConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ParagonConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error (a typo must not pass silently)."""
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a typo must not pass silently),
+        and so is a removed setting at any value but the one the model now always computes."""
         known = {f.name for f in fields(cls)}
-        values = {k: v for k, v in values.items() if k not in RETIRED_FIELDS}
+        values = without_removed_fields(values)
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown ParagonConfig fields: {unknown}")
@@ -226,6 +214,37 @@ INFERENCE_FIELDS = (
 # `eval_weight_temperature` tempered the weights at evaluation, which the metrics no longer
 # allow (docs/training.md, "Metrics": every metric reads the model's own weights).
 RETIRED_FIELDS = frozenset({"eval_weight_temperature"})
+
+# Switches that no recipe used, removed with the value the model now always has (their
+# measurements: docs/experiments/model-log.md). A checkpoint saved with that value loads; one
+# trained with another value computed something this model cannot, and is refused by name.
+REMOVED_SWITCHES: dict[str, Any] = {
+    "relation_binding": False,
+    "scene_observation": False,
+    "object_attention": "slot",
+    "phrase_spread_weight": 0.0,
+    "mpnn_aggr": "max",
+    "position_encoding": True,
+}
+# ... and a setting read only by a removed switch, dropped at any value.
+REMOVED_DEPENDENTS = frozenset({"binding_steps"})
+
+
+def without_removed_fields(values: dict[str, Any]) -> dict[str, Any]:
+    """``values`` without retired and removed fields; a removed switch set otherwise than the
+    model now computes is an error naming it."""
+    changed = [f"{k}={values[k]!r}" for k, kept in REMOVED_SWITCHES.items() if k in values and values[k] != kept]
+    if changed:
+        raise ValueError(
+            f"model setting {', '.join(changed)} was removed (docs/experiments/model-log.md has its measurements): "
+            "this version always computes "
+            + ", ".join(
+                f"{k}={v!r}" for k, v in REMOVED_SWITCHES.items() if any(c.startswith(k + "=") for c in changed)
+            )
+            + "; train the model again, or use the paragon version that made it"
+        )
+    dropped = RETIRED_FIELDS | REMOVED_DEPENDENTS | set(REMOVED_SWITCHES)
+    return {k: v for k, v in values.items() if k not in dropped}
 
 
 def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:

@@ -557,7 +557,7 @@ def collate(
 # What an inference batch holds (``collate(..., supervision=False)``): the instruction's words and
 # parse, the objects' crops and boxes, the places estimated from those boxes, the workspace bounds.
 OBSERVED_KEYS = frozenset(
-    {"word_emb", "token_mask", "pos_ids", "edge_index", "edge_type", "tree_path", "obj_feat", "obj_crops"}
+    {"word_emb", "token_mask", "pos_ids", "edge_index", "edge_type", "obj_feat", "obj_crops"}
     | {"obj_mask", "obj_pos", "obj_box", "obj_radius", "bounds"}
 )
 

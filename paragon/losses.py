@@ -3,7 +3,7 @@ r"""The training objective (paper, "End-to-end Training").
 .. math::
     \mathcal{J} = \underbrace{-\log \sum_k w^*_k \exp\big(-\|x^*_k - \bar x\|^2 / 2\sigma^2\big)}_{\text{nll}}
         + \lambda\,\mathcal{J}_s \;[+\; \mu\,\mathrm{CE}(b_\text{subj}, m_\text{subj})]
-        \;[+\; \nu\,\mathcal{J}_\text{ref} + \rho\,\mathcal{J}_\text{rel} + \kappa\,\mathcal{J}_\text{spread}
+        \;[+\; \nu\,\mathcal{J}_\text{ref} + \rho\,\mathcal{J}_\text{rel}
         + \eta\,\mathcal{J}_\text{phrase} + \zeta\,(\mathcal{J}_\text{factor} + \mathcal{J}_\text{between})]
 
 averaged over the batch, with sigma = 0.12 in normalised coordinates (0.06 of the workspace
@@ -20,7 +20,6 @@ from torch import Tensor
 
 from paragon.configuration_paragon import ParagonConfig
 from paragon.modeling_paragon import ParagonOutput, masked_logits
-from paragon.parsing import FAR_IN_TREE, tree_distance
 
 
 def mixture_nll(particles: Tensor, log_weights: Tensor, target: Tensor, sigma: float) -> Tensor:
@@ -95,23 +94,6 @@ def relation_ce(relation_logits: Tensor, ref_relation: Tensor, assign: Tensor) -
     return F.cross_entropy(relation_logits.reshape(B * N, classes), labels.reshape(-1))
 
 
-def phrase_spread(object_attn: Tensor, tree_path: Tensor, assign: Tensor) -> Tensor:
-    r"""How far apart in the dependency tree the words of each matched slot's object phrase lie:
-    :math:`\mathcal{J}_\text{spread} = \frac{1}{|r|}\sum_r \sum_{l,m} a^{\pi(r)}_l a^{\pi(r)}_m
-    d(l, m) / d_\text{far}` with :math:`d` the tree distance (``paragon.parsing.tree_distance``).
-    A slot that reads "ball" and "box" of "left of the ball and behind the box" pays for it,
-    one that reads "red ball" hardly: a reference's phrase is one place in the tree, and a slot
-    holding two of them cannot bind either to its relation (docs/model.md, "Relation binding").
-
-    Shapes:
-        object_attn (B, N, L), tree_path (B, L, L), assign (B, R) -> () (0 when nothing is matched).
-    """
-    distance = tree_distance(tree_path) / FAR_IN_TREE  # (B, L, L) in [0, 1]
-    spread = torch.einsum("bnl,blm,bnm->bn", object_attn, distance, object_attn)  # (B, N)
-    b, r = torch.nonzero(assign >= 0, as_tuple=True)
-    return spread[b, assign[b, r]].sum() / max(len(b), 1)
-
-
 def phrase_nll(attn: Tensor, words: Tensor, assign: Tensor) -> Tensor:
     r"""How little of a matched slot's attention falls on its reference's words:
     :math:`-\frac{1}{|r|}\sum_r \log\big(\sum_{l \in W_r} a^{\pi(r)}_l + \epsilon\big)` over the
@@ -176,9 +158,9 @@ def paragon_loss(
     output: ParagonOutput, batch: dict[str, Tensor], config: ParagonConfig
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """The scalar loss to back-propagate and its detached parts (``nll``, ``recovery``, and
-    ``subject`` / ``reference`` / ``relation`` / ``spread`` / ``phrase`` / ``factor`` with
+    ``subject`` / ``reference`` / ``relation`` / ``phrase`` / ``factor`` with
     ``config.subject_supervision`` / ``reference_supervision`` / ``relation_supervision`` /
-    ``phrase_spread_weight`` / ``phrase_weight`` (these two with soft parsing) /
+    ``phrase_weight`` (with soft parsing) /
     ``relation_factor_weight``, and ``between`` with it and ``between_factor``; ``loss`` is the total)."""
     nll = mixture_nll(output.particles, output.log_weights, batch["target_pos"], config.sigma).mean()
     recovery = output.recovery_loss.mean()
@@ -188,10 +170,9 @@ def paragon_loss(
         subject = F.cross_entropy(output.subject_logits, batch["subject_index"])
         loss = loss + config.subject_weight * subject
         parts["subject"] = subject
-    spread_term = config.phrase_spread_weight > 0 and config.soft_parsing
     phrase_term = config.phrase_weight > 0 and config.soft_parsing
     factor_term = config.relation_factor_weight > 0 and output.factor_logits is not None
-    if config.reference_supervision or config.relation_supervision or spread_term or phrase_term or factor_term:
+    if config.reference_supervision or config.relation_supervision or phrase_term or factor_term:
         log_belief = reference_log_belief(output.object_logits, batch["ref_candidates"])
         assign = match_references(log_belief, batch["ref_candidates"])
     if config.reference_supervision:
@@ -202,10 +183,6 @@ def paragon_loss(
         relation = relation_ce(output.relation_logits, batch["ref_relation"], assign)
         loss = loss + config.relation_weight * relation
         parts["relation"] = relation
-    if spread_term:
-        spread = phrase_spread(output.object_attn, batch["tree_path"], assign)
-        loss = loss + config.phrase_spread_weight * spread
-        parts["spread"] = spread
     if phrase_term:
         phrase = phrase_loss(output, batch, assign)
         loss = loss + config.phrase_weight * phrase

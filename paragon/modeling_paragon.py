@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from paragon.configuration_paragon import ParagonConfig
 from paragon.encoders import CropCNN
-from paragon.parsing import NUM_EDGE_TYPES, POS_TAGS, num_tree_paths, path_ids_within, path_steps
+from paragon.parsing import NUM_EDGE_TYPES, POS_TAGS
 from paragon_data.relations import COLLISION_CLEARANCE, RELATIONS
 
 
@@ -94,11 +94,10 @@ class DependencyMPNN(nn.Module):
         h_i^{l+1} = \mathrm{LayerNorm}\Big(h_i^l + \mathrm{MLP}_u^l\big([h_i^l \,\|\,
         \textstyle\max_{j \in \mathcal{N}(i)} m_{j \to i}^l]\big)\Big)
 
-    with the aggregation (max by default) over incoming edges; a node without incoming edges
-    aggregates zeros. Node features are POS tags, as in the paper (the words enter through the
-    attention-weighted sums), plus :math:`P_i`, a fixed sinusoidal encoding of the token's
-    position (``position_encoding``; zero when off). Without it two nouns in the same grammatical
-    role get the same features, so slots cannot tell "the ball" from "the box" and every slot's
+    with the max over incoming edges; a node without incoming edges aggregates zeros. Node
+    features are POS tags, as in the paper (the words enter through the attention-weighted sums),
+    plus :math:`P_i`, a fixed sinusoidal encoding of the token's position. Without it two nouns
+    in the same grammatical role get the same features, so slots cannot tell "the ball" from "the box" and every slot's
     relation attention came out the same (measured: docs/model.md, "Token positions"). With
     ``parser_words`` the node features also get :math:`W\,\mathrm{LN}(\omega_i)`, the token's
     word embedding projected, with :math:`W = 0` when added: fine-tuning can then learn lexical
@@ -112,9 +111,7 @@ class DependencyMPNN(nn.Module):
     def __init__(self, config: ParagonConfig):
         super().__init__()
         dim = config.struct_dim
-        self.aggr = {"max": "amax", "sum": "sum", "mean": "mean"}[config.mpnn_aggr]
         self.pos_emb = nn.Embedding(len(POS_TAGS), dim, padding_idx=0)
-        self.position_encoding = config.position_encoding
         self.edge_emb = nn.ModuleList(nn.Embedding(NUM_EDGE_TYPES, dim) for _ in range(config.mpnn_layers))
         self.message = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
         self.update = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
@@ -134,14 +131,13 @@ class DependencyMPNN(nn.Module):
             if word_emb is None:
                 raise ValueError("parser_words needs word_emb (B, L, Dw)")
             h = h + self.words(word_emb)
-        if self.position_encoding:
-            h = h + sinusoidal_positions(L, h.shape[-1], h.device, h.dtype)
+        h = h + sinusoidal_positions(L, h.shape[-1], h.device, h.dtype)
         h = h.reshape(B * L, -1)  # (B*L, S)
         src, dst = edge_index
         for edge_emb, message, update, norm in zip(self.edge_emb, self.message, self.update, self.norm):
             msg = message(torch.cat([h[src], edge_emb(edge_type)], dim=-1))  # (E, S)
             agg = h.new_zeros(h.shape).scatter_reduce(
-                0, dst[:, None].expand_as(msg), msg, reduce=self.aggr, include_self=False
+                0, dst[:, None].expand_as(msg), msg, reduce="amax", include_self=False
             )  # (B*L, S)
             h = norm(h + update(torch.cat([h, agg], dim=-1)))
         return h.reshape(B, L, -1) * token_mask[..., None]
@@ -218,63 +214,13 @@ class AttentionWeights(nn.Module):
         self.heads = heads
         self.q, self.k = nn.Linear(dim, dim), nn.Linear(dim, dim)
 
-    def forward(self, queries: Tensor, keys: Tensor, token_mask: Tensor, bias: Tensor | None = None) -> Tensor:
-        """``bias`` (B, H, N, L), when given, is added to the logits."""
+    def forward(self, queries: Tensor, keys: Tensor, token_mask: Tensor) -> Tensor:
         B, N, S = queries.shape
         L, H = keys.shape[1], self.heads
         q = self.q(queries).reshape(B, N, H, S // H)
         k = self.k(keys).reshape(B, L, H, S // H)
         logits = torch.einsum("bnhd,blhd->bhnl", q, k) * (S // H) ** -0.5  # (B, H, N, L)
-        if bias is not None:
-            logits = logits + bias
         return masked_softmax(logits, token_mask[:, None, None, :]).mean(dim=1)  # (B, N, L)
-
-
-BINDING_PRIOR = 2.0  # logits: the binding table's start on a relation word's likely paths
-BINDING_PRIOR_UP = 5  # ... which climb 1 to this many steps (and descend at most 1)
-
-
-class RelationBinding(nn.Module):
-    r"""Where each slot's relation words lie in the tree, seen from the slot's object words.
-
-    .. math::
-        \beta_{h,n,m} = \textstyle\sum_l a^n_{\text{obj},l}\; E_h[\tau_{l,m}]
-
-    with :math:`\tau_{l,m}` the id of the tree path from token l to token m (``paragon.parsing``:
-    u steps up to their lowest common ancestor, d steps down), told apart up to ``binding_steps``
-    each way (longer paths share one id), and :math:`E` a learnt table (one value per head). It
-    starts at ``BINDING_PRIOR`` on the paths that climb one to ``BINDING_PRIOR_UP`` steps and
-    descend at most one (a relation word above its noun, "left" in "left of the mug", or beside
-    such an ancestor, "left" in "the left side of the box") and at 0 elsewhere: from zero it
-    barely moved within a CPU budget. Added to the relation attention's logits, it lets
-    the slot holding "bowl" in "left of the mug and behind the bowl" prefer the words near its own
-    noun in the tree ("behind", two steps up) to those near the other one: without it every slot's
-    relation attention read the same mixture of all relation words (docs/model.md, "Relation
-    binding"). The first word of a diagonal ("front" in "in front and to the left of the bowl")
-    and relation words above "one of the two bowls" lie four to five steps up: with
-    ``binding_steps`` 3 they shared the id of every far word.
-
-    Shapes:
-        object_attn (B, N, L), tree_path (B, L, L) -> (B, H, N, L).
-    """
-
-    def __init__(self, config: ParagonConfig):
-        super().__init__()
-        self.steps = config.binding_steps
-        self.table = nn.Embedding(num_tree_paths(self.steps), config.attn_heads)
-        self.reset_parameters()
-
-    def reset_parameters(self) -> None:
-        with torch.no_grad():
-            self.table.weight.zero_()
-            for path in range(1, self.table.num_embeddings):
-                up, down = path_steps(path, self.steps)
-                if 1 <= up <= BINDING_PRIOR_UP and down <= 1:
-                    self.table.weight[path] = BINDING_PRIOR
-
-    def forward(self, object_attn: Tensor, tree_path: Tensor) -> Tensor:
-        per_pair = self.table(path_ids_within(tree_path, self.steps))  # (B, L, L, H): how token m looks from token l
-        return torch.einsum("bnl,blmh->bhnm", object_attn, per_pair)
 
 
 @dataclass
@@ -323,16 +269,14 @@ class SoftParser(nn.Module):
 
     Structural features :math:`x = \mathrm{MPNN}(\text{tree})`; subject attention
     :math:`a_\text{subj} = \mathrm{softmax}_l(w^\top x_l + b)`; slot attention gives N slots and
-    the object-phrase attentions :math:`a^n_\text{obj}` (or, with ``object_attention="mha"``, a
-    multi-head attention from the slots does); a multi-head attention from the slots (query) to
+    the object-phrase attentions :math:`a^n_\text{obj}`; a multi-head attention from the slots (query) to
     the structural features (key) gives the relation-phrase attentions :math:`a^n_\text{rel}`.
     Phrase embeddings are attention-weighted sums of word embeddings,
-    :math:`\varphi_\gamma = \sum_l a_{\gamma,l}\,\omega_l`. With ``relation_binding`` the
-    relation attention's logits also get :class:`RelationBinding`'s tree-path bias.
+    :math:`\varphi_\gamma = \sum_l a_{\gamma,l}\,\omega_l`.
 
     Shapes:
-        word_emb (B, L, Dw), token_mask (B, L), pos_ids (B, L), edge_index (2, E), edge_type (E,),
-        tree_path (B, L, L) (read only with ``relation_binding``) -> :class:`Triplets`.
+        word_emb (B, L, Dw), token_mask (B, L), pos_ids (B, L), edge_index (2, E), edge_type (E,)
+        -> :class:`Triplets`.
     """
 
     def __init__(self, config: ParagonConfig):
@@ -341,11 +285,7 @@ class SoftParser(nn.Module):
         self.subject = nn.Linear(config.struct_dim, 1)
         self.subject_slot = config.subject_slot
         self.slots = SlotAttention(config)
-        self.object_mha = (
-            AttentionWeights(config.struct_dim, config.attn_heads) if config.object_attention == "mha" else None
-        )
         self.relation_mha = AttentionWeights(config.struct_dim, config.attn_heads)
-        self.binding = RelationBinding(config) if config.relation_binding else None
         self.recovery = SentenceRecovery(config)
 
     def forward(
@@ -356,21 +296,13 @@ class SoftParser(nn.Module):
         edge_index: Tensor,
         edge_type: Tensor,
         generator: torch.Generator | None = None,
-        tree_path: Tensor | None = None,
     ) -> Triplets:
         x = self.mpnn(pos_ids, token_mask, edge_index, edge_type, word_emb)  # (B, L, S)
         subject_logits = self.subject(x).squeeze(-1)  # (B, L)
         a_subj = masked_softmax(subject_logits, token_mask)  # (B, L)
         claimed = subject_logits if self.subject_slot else None
         slots, a_obj = self.slots(x, token_mask, generator, claimed)  # (B, N, S), (B, N, L)
-        if self.object_mha is not None:
-            a_obj = self.object_mha(slots, x, token_mask)
-        bias = None
-        if self.binding is not None:
-            if tree_path is None:
-                raise ValueError("relation_binding needs the batch's tree_path (B, L, L)")
-            bias = self.binding(a_obj, tree_path)  # (B, H, N, L)
-        a_rel = self.relation_mha(slots, x, token_mask, bias)  # (B, N, L)
+        a_rel = self.relation_mha(slots, x, token_mask)  # (B, N, L)
         subj = torch.einsum("bl,bld->bd", a_subj, word_emb)  # (B, Dw)
         obj, rel = a_obj @ word_emb, a_rel @ word_emb  # (B, N, Dw)
         per_token = (
@@ -641,9 +573,6 @@ class BetweenFactor(nn.Module):
         return (F.logsigmoid(s) * (weight[:, n] * weight[:, m])[..., None]).sum(dim=1)  # (B, K)
 
 
-SCENE_FEATURES = 9  # per (particle, object): placement 2, offset 2, object size 2, subject belief 1, subject size 2
-
-
 class ParticleGNN(nn.Module):
     r"""Particle mean-field GNN over the target node (0) and the N context nodes (paper,
     "Relational Reasoning in Mean-field GNN").
@@ -695,11 +624,10 @@ class ParticleGNN(nn.Module):
         ``slot_weight`` (B, N) in [0, 1], when given, scales each context node's message to the
         target and its reweighting score: how much slot n is a real reference (docs/model.md,
         "Slot gating"); None weighs every slot 1, as in the paper. ``subject_belief`` (B, O) is
-        the moved object's grounding, read by the scene message (``scene_observation``) and the
-        free-space factor (``free_space``), which also reads ``obj_radius`` (B, O) and ``bounds``
-        (B, 4) in table metres. ``between_share`` (B, N), with ``between_factor``: the share of
-        slot n's gate that names "between", which :class:`BetweenFactor` weighs and
-        :class:`RelationFactor` leaves out.
+        the moved object's grounding, read by the free-space factor (``free_space``), which also
+        reads ``obj_radius`` (B, O) and ``bounds`` (B, 4) in table metres. ``between_share``
+        (B, N), with ``between_factor``: the share of slot n's gate that names "between", which
+        :class:`BetweenFactor` weighs and :class:`RelationFactor` leaves out.
     """
 
     def __init__(self, config: ParagonConfig):
@@ -723,7 +651,6 @@ class ParticleGNN(nn.Module):
         self.upd_out = nn.Linear(D, D)
         self.score_h, self.score_o, self.score_out = nn.Linear(D, D), nn.Linear(D, D, bias=False), nn.Linear(D, 1)
         self.decoder = nn.Linear(D, 2)
-        self.scene = mlp(SCENE_FEATURES, D, D) if config.scene_observation else None
         self.relation = RelationFactor(config.word_dim, D) if config.relation_factor else None
         self.between = BetweenFactor(D) if config.between_factor else None
         self.free_space_taus = (
@@ -744,32 +671,6 @@ class ParticleGNN(nn.Module):
         Every network acts on each particle alone, so a model trained with few particles can
         infer with more (a finer approximation of the same posterior)."""
         return self.k_train if self.training else self.k_eval
-
-    def scene_message(self, x: Tensor, obj_pos: Tensor, obj_box: Tensor, obj_mask: Tensor, subject: Tensor) -> Tensor:
-        r"""What every object tells the target's particles about where they stand now: a deepset
-        :math:`\sum_m f_s([x_k,\; x_k - y_m,\; s_m,\; b^\text{subj}_m,\; s_\text{subj}])` over
-        the real objects, with :math:`x_k` particle k's current placement, :math:`s_m` object
-        m's box size and :math:`s_\text{subj}` the moved object's (belief-weighted). The
-        references alone do not tell a particle that it lands on an unreferenced object or off
-        the table (docs/model.md, "Where the placement fails").
-
-        Shapes:
-            x (B, K, 2), obj_pos (B, O, 2), obj_box (B, O, 4), obj_mask (B, O), subject (B, O)
-            -> (B, K, D).
-        """
-        B, K, n_obj = x.shape[0], x.shape[1], obj_pos.shape[1]
-        size = obj_box[..., 2:] - obj_box[..., :2]  # (B, O, 2)
-        subject_size = (subject[:, None] @ size).expand(B, n_obj, 2)  # (B, O, 2)
-        per_object = torch.cat([size, subject[..., None], subject_size], dim=-1)  # (B, O, 5)
-        features = torch.cat(
-            [
-                x[:, :, None].expand(B, K, n_obj, 2),
-                x[:, :, None] - obj_pos[:, None],
-                per_object[:, None].expand(B, K, n_obj, 5),
-            ],
-            dim=-1,
-        )  # (B, K, O, SCENE_FEATURES)
-        return (self.scene(features) * obj_mask[:, None, :, None]).sum(dim=2)  # (B, K, D)
 
     def free_space(
         self, x: Tensor, obj_pos: Tensor, obj_radius: Tensor, obj_mask: Tensor, subject: Tensor, bounds: Tensor
@@ -907,7 +808,6 @@ class ParticleGNN(nn.Module):
         V, K, D = N + 1, self.K, self.msg_h.in_features
         obs, log_iw, seen = self.observations(object_belief, obj_pos, obj_box, obj_mask, alpha, generator)
         anchor = self.anchor(seen, gate)  # (B, K, 2)
-        subject = obj_mask.float() if subject_belief is None else subject_belief  # (B, O), for the scene message
         log_w = torch.log_softmax((log_iw * gate[..., None]).sum(dim=1), dim=-1)  # (B, K)
         upd_obs, score_obs = self.upd_in(obs), self.score_o(obs)  # (B, V, K, D)
         e_fwd, e_rev = self.edge_fwd(relation_emb)[:, :, None], self.edge_rev(relation_emb)[:, :, None]  # (B, N, 1, D)
@@ -920,9 +820,6 @@ class ParticleGNN(nn.Module):
         for _ in range(self.iters):
             hm = self.msg_h(h)  # (B, V, K, D)
             to_target = (F.relu(hm[:, 1:] + e_fwd) * gate[:, :, None, None]).sum(dim=1, keepdim=True)  # (B, 1, K, D)
-            if self.scene is not None:
-                x = self.decode(h[:, 0], anchor)  # (B, K, 2) placements now
-                to_target = to_target + self.scene_message(x, obj_pos, obj_box, obj_mask, subject)[:, None]
             to_context = F.relu(hm[:, :1] + e_rev)  # (B, N, K, D) target -> each context node
             agg = torch.cat([to_target, to_context], dim=1)  # (B, V, K, D)
             h = h + self.upd_out(F.relu(self.upd_h(self.upd_norm(h)) + self.upd_in(agg) + upd_obs))
@@ -945,7 +842,7 @@ class ParticleGNN(nn.Module):
             """The target's factors (B, K) at placements x (B, K, 2) whose references stand at seen (B, N, K, 2)."""
             out = x.new_zeros(x.shape[:2])
             if free_space:
-                out = out + self.free_space(x, obj_pos, obj_radius, obj_mask.float(), subject, bounds)
+                out = out + self.free_space(x, obj_pos, obj_radius, obj_mask.float(), subject_belief, bounds)
             if self.relation is not None:
                 one_object = gate if self.between is None else gate * (1 - between_share)  # (B, N)
                 out = out + self.relation(x, seen, relation_emb, one_object)
@@ -1016,7 +913,7 @@ class ParagonModel(nn.Module):
         words, token_mask, obj_mask = batch["word_emb"], batch["token_mask"], batch["obj_mask"]
         if self.parser is not None:
             graph = (batch["pos_ids"], batch["edge_index"], batch["edge_type"])
-            t = self.parser(words, token_mask, *graph, generator, batch.get("tree_path"))
+            t = self.parser(words, token_mask, *graph, generator)
         else:
             t = sentence_triplets(words, token_mask, self.config.num_slots)
         phrases = torch.cat([t.subject_emb[:, None], t.object_emb], dim=1)  # (B, 1 + N, Dw)

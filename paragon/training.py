@@ -298,11 +298,11 @@ def _section(cls: type, values: dict[str, Any], where: str) -> Any:
 
 def recipe_path(name_or_path: str | Path) -> Path | Any:
     """A recipe file: an existing path, or a name (with or without ``.toml``) in the ``finetune`` package."""
-    from finetune import recipes
-
     path = Path(name_or_path)
     if path.is_file():
         return path
+    from finetune import recipes
+
     name = path.name if path.name.endswith(".toml") else f"{path.name}.toml"
     shipped = recipes().joinpath(name)
     if shipped.is_file():

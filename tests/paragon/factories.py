@@ -7,9 +7,17 @@ import torch
 
 from paragon.configuration_paragon import ParagonConfig
 from paragon.parsing import DEP_LABELS, POS_TAGS, Parse, batch_parses
+from paragon.training import load_recipe
+
+# The paper's model (finetune/paper.toml) without its sizes: the unit tests start from it and
+# switch on the parts they test (the shipped model is ParagonConfig's defaults).
+SIZES = ("num_particles", "eval_particles", "gnn_iters", "particle_dim")
+PAPER_SWITCHES = {k: v for k, v in load_recipe("paper").model.items() if k not in SIZES}
 
 # Small dimensions so the whole suite runs in seconds on two cores.
 SMALL = ParagonConfig(
+    **PAPER_SWITCHES,
+    eval_particles=0,
     word_dim=24,
     visual_dim=16,
     crop_size=16,

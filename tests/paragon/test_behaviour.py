@@ -12,13 +12,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-import torch
 
 from paragon.data import DataSelection
 from paragon.evaluation import evaluate
 from paragon.training import DataRecipe, Recipe, TrainConfig, load_checkpoint, load_recipe, train
 from paragon_data.workspace import Workspace
-from tests.paragon.workspaces import copy_workspace, generated_source, tiny_model
+from tests.paragon.workspaces import copy_workspace, generated_source, tiny_sizes
 
 # Recorded on main before the restructuring of issue #31 (tiny shipped recipe, seed 5, 4 steps).
 LOSSES = [53.319644927978516, 40.584564208984375, 53.17567443847656, 32.336246490478516]
@@ -35,7 +34,7 @@ def ws(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
 
 def pinned_recipe(clip: Path) -> Recipe:
     """The shipped recipe's model at the unit tests' sizes, four steps of four examples."""
-    model = {**load_recipe("pretrain").model_config().to_dict(), **tiny_model(clip, eval_particles=16)}
+    model = {**load_recipe("pretrain").model_config().to_dict(), **tiny_sizes(clip), "eval_particles": 16}
     train = TrainConfig(
         max_steps=4, batch_size=4, log_every=1, checkpoint_every=4, warmup_steps=0, keep_checkpoints=0, seed=5
     )

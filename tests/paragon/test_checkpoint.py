@@ -22,3 +22,11 @@ def test_a_checkpoint_of_the_code_before_the_restructuring_loads_and_predicts_as
     assert float(out.particles.double().sum()) == pytest.approx(-4.06384759163484, rel=1e-5)
     mean = (out.log_weights.double().exp() * out.particles.double().sum(-1)).sum()
     assert float(mean) == pytest.approx(-0.19971041529830302, rel=1e-5)
+
+
+def test_a_checkpoint_trained_with_a_removed_switch_is_refused_naming_it(tmp_path: Path) -> None:
+    state = torch.load(MAIN_CHECKPOINT, weights_only=False)
+    state["model_config"]["relation_binding"] = True
+    torch.save(state, tmp_path / "bound.pt")
+    with pytest.raises(ValueError, match="relation_binding=True was removed"):
+        load_checkpoint(tmp_path / "bound.pt")

@@ -52,7 +52,6 @@ def checkpoint(ws: Workspace, clip: Path) -> Path:
 # Every switch of the shipped recipe that reads the objects' places or radii at inference.
 SHIPPED_SWITCHES = dict(
     anchored_decoder=True,
-    scene_observation=True,
     grounding_position=True,
     free_space=True,
     free_space_eval_temperature=0.0005,
@@ -369,7 +368,7 @@ def test_an_empty_and_a_very_long_text_keep_their_batch_working(ws: Workspace, c
     assert len(given[1].parse) == 0 and given[1].word_emb.shape == (0, model.word_dim)
     assert len(given[2].parse) == model.max_tokens and given[2].parse.dropped > 2000
     batch = collate(given, supervision=False)
-    assert batch["tree_path"].shape == (3, model.max_tokens, model.max_tokens)
+    assert batch["pos_ids"].shape == (3, model.max_tokens)
     assert batch["word_emb"].shape == (3, model.max_tokens, model.word_dim)
 
 

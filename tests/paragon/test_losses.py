@@ -11,13 +11,11 @@ from paragon.losses import (
     mixture_nll,
     paragon_loss,
     phrase_nll,
-    phrase_spread,
     reference_log_belief,
     reference_nll,
     relation_ce,
 )
 from paragon.modeling_paragon import ParagonModel
-from paragon.parsing import FAR_IN_TREE, Parse, batch_parses, path_id, tree_distance
 from tests.paragon.factories import make_batch, small_config
 
 
@@ -154,35 +152,6 @@ def test_the_between_term_teaches_the_between_factor():
     assert model.gnn.between.net[0].weight.grad.abs().sum() > 0
 
 
-def test_tree_distance_counts_steps_and_puts_long_paths_far():
-    ids = torch.tensor([[path_id(2, 1), path_id(0, 0), 0]])  # up 2 down 1, the token itself, too long
-    assert tree_distance(ids).tolist() == [[3.0, 0.0, float(FAR_IN_TREE)]]
-
-
-def test_phrase_spread_charges_a_slot_for_nouns_far_apart_in_the_tree():
-    # "put red ball left of box": put -> ball -> red; put -> left -> of -> box
-    parse = Parse(
-        text="put red ball left of box",
-        tokens=("put", "red", "ball", "left", "of", "box"),
-        offsets=(0, 4, 8, 13, 18, 21),
-        pos_ids=(16, 1, 8, 3, 2, 8),
-        heads=(0, 2, 0, 0, 3, 4),
-        dep_ids=(0, 6, 21, 4, 39, 35),
-    )
-    tree = batch_parses([parse])["tree_path"]  # (1, L, L)
-    attn = torch.zeros(1, 3, 6)
-    attn[0, 0, [1, 2]] = 0.5  # "red ball": one phrase
-    attn[0, 1, [2, 5]] = 0.5  # "ball" and "box": two references in one slot
-    attn[0, 2, [0, 5]] = 0.5  # an unmatched slot, however spread, costs nothing
-    one_phrase = phrase_spread(attn, tree, torch.tensor([[0]]))
-    two_nouns = phrase_spread(attn, tree, torch.tensor([[1]]))
-    assert torch.isclose(one_phrase, torch.tensor(2 * 0.25 * 1 / FAR_IN_TREE))  # red -> ball: 1 step
-    assert torch.isclose(two_nouns, torch.tensor(2 * 0.25 * 4 / FAR_IN_TREE))  # ball -> put -> left -> of -> box
-    assert phrase_spread(attn, tree, torch.tensor([[-1]])) == 0
-    both = phrase_spread(attn, tree, torch.tensor([[0, 1]]))
-    assert torch.isclose(both, (one_phrase + two_nouns) / 2)
-
-
 def test_phrase_nll_is_the_attention_a_matched_slot_leaves_off_its_words():
     attn = torch.tensor([[[0.8, 0.1, 0.1], [0.2, 0.3, 0.5]]])  # (1, N=2, L=3)
     words = torch.tensor([[[False, True, True], [True, False, False], [False, False, False]]])  # (1, R=3, L)
@@ -197,7 +166,6 @@ def test_phrase_nll_is_the_attention_a_matched_slot_leaves_off_its_words():
 @pytest.mark.parametrize(
     "weight, part, reached",
     [
-        ("phrase_spread_weight", "spread", ["slots.slots_mu"]),
         ("phrase_weight", "phrase", ["slots.slots_mu", "relation_mha.q.weight"]),  # object and relation attention
     ],
 )

@@ -6,14 +6,11 @@ import torch.nn.functional as F
 
 from paragon.losses import mixture_nll, paragon_loss
 from paragon.modeling_paragon import (
-    BINDING_PRIOR,
-    AttentionWeights,
     BetweenFactor,
     DependencyMPNN,
     Grounding,
     ParagonModel,
     ParticleGNN,
-    RelationBinding,
     RelationFactor,
     SlotAttention,
     SoftParser,
@@ -22,7 +19,7 @@ from paragon.modeling_paragon import (
     masked_softmax,
     soft_resample,
 )
-from paragon.parsing import Parse, batch_parses, path_id
+from paragon.parsing import Parse, batch_parses
 from paragon_data.relations import COLLISION_CLEARANCE, Frame, between_margin, pair_margin
 from tests.paragon.factories import collate, make_batch, make_example, small_config
 
@@ -36,7 +33,7 @@ def padded_pair(config):
 
 def parser_inputs(batch):
     graph = batch["pos_ids"], batch["edge_index"], batch["edge_type"]
-    return batch["word_emb"], batch["token_mask"], *graph, None, batch["tree_path"]
+    return batch["word_emb"], batch["token_mask"], *graph, None
 
 
 def close(a, b):
@@ -96,35 +93,12 @@ def test_token_positions_tell_apart_nouns_in_the_same_role():
     graph = batch_parses([parse])
     inputs = (graph["pos_ids"], graph["token_mask"], graph["edge_index"], graph["edge_type"])
     torch.manual_seed(0)
-    with_positions = DependencyMPNN(small_config())(*inputs)[0]  # (L, S)
-    torch.manual_seed(0)
-    without = DependencyMPNN(small_config(position_encoding=False))(*inputs)[0]
-    close(without[2], without[4])  # "ball" and "box" look alike to the parser without positions
+    mpnn = DependencyMPNN(small_config())
+    with_positions = mpnn(*inputs)[0]  # (L, S)
     assert (with_positions[2] - with_positions[4]).abs().max() > 1e-2
-
-
-def test_relation_binding_points_each_slot_at_the_words_above_its_own_noun():
-    # "put left of ball behind of box": ball is two steps below "left", box two below "behind".
-    parse = Parse(
-        text="put left of ball behind of box",
-        tokens=("put", "left", "of", "ball", "behind", "of", "box"),
-        offsets=(0, 4, 9, 12, 17, 24, 27),
-        pos_ids=(16, 3, 2, 8, 2, 2, 8),
-        heads=(0, 0, 1, 2, 0, 4, 5),
-        dep_ids=(0, 4, 39, 35, 39, 39, 35),
-    )
-    config = small_config(relation_binding=True)
-    binding = RelationBinding(config)
-    with torch.no_grad():
-        binding.table.weight[path_id(2, 0, config.binding_steps)] = 20.0  # "two steps above my object words"
-    tree = batch_parses([parse])["tree_path"]  # (1, L, L)
-    object_attn = torch.zeros(1, 2, 7)
-    object_attn[0, 0, 3] = object_attn[0, 1, 6] = 1.0  # slot 0 holds "ball", slot 1 "box"
-    attention = AttentionWeights(config.struct_dim, config.attn_heads)
-    torch.nn.init.zeros_(attention.q.weight), torch.nn.init.zeros_(attention.q.bias)  # the bias alone decides
-    relation_attn = attention(torch.zeros(1, 2, config.struct_dim), torch.zeros(1, 7, config.struct_dim),
-                              torch.ones(1, 7, dtype=torch.bool), binding(object_attn, tree))  # fmt: skip
-    assert relation_attn[0, 0, 1] > 0.99 and relation_attn[0, 1, 4] > 0.99
+    # The same tree without the positions: "ball" and "box" (same tags, same role) look alike.
+    plain = mpnn.pos_emb(graph["pos_ids"])
+    assert torch.equal(plain[0, 2], plain[0, 4])
 
 
 def test_words_the_subject_claims_are_not_the_slots_to_read(config, batch):
@@ -145,39 +119,17 @@ def test_words_the_subject_claims_are_not_the_slots_to_read(config, batch):
     assert parser.subject.weight.grad.abs().sum() > 0
 
 
-def test_binding_steps_size_the_table_and_its_prior_reaches_five_steps_up():
-    short = RelationBinding(small_config(relation_binding=True))  # binding_steps 3: old checkpoints' table
-    long = RelationBinding(small_config(relation_binding=True, binding_steps=6))
-    assert short.table.num_embeddings == 17 and long.table.num_embeddings == 50
-    start = long.table.weight[:, 0]
-    assert start[path_id(4, 1, 6)] == BINDING_PRIOR and start[path_id(5, 0, 6)] == BINDING_PRIOR
-    assert start[path_id(6, 0, 6)] == 0 and start[path_id(2, 2, 6)] == 0 and start[0] == 0
-    assert short.table.weight[path_id(3, 1, 3), 0] == BINDING_PRIOR
-
-
 # ---- masks: padding never leaks ---------------------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    "object_attention, words, binding, subject_slot",
-    [
-        ("slot", False, False, False),
-        ("mha", False, False, False),
-        ("slot", True, True, False),
-        ("slot", False, False, True),
-    ],
-)
-def test_padding_does_not_change_the_parser(object_attention, words, binding, subject_slot):
-    config = small_config(
-        object_attention=object_attention, parser_words=words, relation_binding=binding, subject_slot=subject_slot
-    )
+@pytest.mark.parametrize("words, subject_slot", [(False, False), (True, False), (False, True)])
+def test_padding_does_not_change_the_parser(words, subject_slot):
+    config = small_config(parser_words=words, subject_slot=subject_slot)
     one, two = padded_pair(config)
     parser = SoftParser(config).eval()
     if words:  # a trained word projection (it starts at zero)
         torch.nn.init.normal_(parser.mpnn.words[1].weight)
         torch.nn.init.normal_(parser.mpnn.words[1].bias)
-    if binding:  # a trained binding table (it starts at a fixed prior)
-        torch.nn.init.normal_(parser.binding.table.weight)
     a, b = parser(*parser_inputs(one)), parser(*parser_inputs(two))
     n = one["token_mask"].shape[1]
     close(a.subject_attn, b.subject_attn[:1, :n])
@@ -255,9 +207,9 @@ def test_the_free_space_factor_switches_off_in_eval_mode_only(config, batch):
     assert not torch.allclose(a.log_weights, b.log_weights)
 
 
-@pytest.mark.parametrize("scene", [False, True])
-def test_padding_does_not_change_grounding_or_particles(scene):
-    config = small_config(particles=False, scene_observation=scene, anchored_decoder=scene)  # K = 1: deterministic
+@pytest.mark.parametrize("anchored", [False, True])
+def test_padding_does_not_change_grounding_or_particles(anchored):
+    config = small_config(particles=False, anchored_decoder=anchored)  # K = 1: deterministic
     one, two = padded_pair(config)
     n_obj = one["obj_mask"].shape[1]
     grounding, gnn = Grounding(config), ParticleGNN(config)
@@ -328,7 +280,7 @@ def test_padding_does_not_change_the_model(vision_encoder, rules):
 @pytest.mark.parametrize("recipe", [False, True])
 def test_an_empty_instruction_reads_no_words_and_changes_no_other_example(recipe):
     # recipe: the shipped recipes' switches on the parser, the slots and the particles.
-    switches = ("subject_slot", "relation_binding", "relation_supervision", "eval_exclude_subject")
+    switches = ("subject_slot", "relation_supervision", "eval_exclude_subject")
     switches += ("eval_close_duplicates", "relation_factor", "between_factor", "free_space", "anchored_decoder")
     config = small_config(particles=False, **{name: recipe for name in switches})
     examples = [make_example(config, seed=s, n_tokens=n) for s, n in ((1, 5), (2, 6), (3, 7))]
@@ -401,23 +353,6 @@ def test_the_anchored_decoder_offsets_particles_from_the_observed_references(con
     particles, _ = gnn(rel, belief, pos, batch["obj_box"], batch["obj_mask"], alpha=1.0, slot_weight=gate)
     expected = (pos[:, 0] + pos[:, 1]) / 2  # the mean of the two references, for every particle
     close(particles, expected[:, None].expand_as(particles))
-
-
-def test_the_scene_observation_lets_particles_see_unreferenced_objects(config, batch):
-    B, N, n_obj = batch["obj_mask"].shape[0], config.num_slots, batch["obj_mask"].shape[1]
-    belief = torch.zeros(B, N, n_obj)
-    belief[..., 0] = 1.0  # every slot refers to object 0; object 1 is never referred to
-    rel = torch.randn(B, N, config.word_dim)
-    h0 = 0.2 * torch.randn(B, N + 1, config.num_particles, config.particle_dim)
-    moved = batch["obj_pos"].clone()
-    moved[:, 1] = -moved[:, 1]
-
-    def particles(gnn, pos):
-        return gnn(rel, belief, pos, batch["obj_box"], batch["obj_mask"], 1.0, torch.Generator().manual_seed(0), h0)[0]
-
-    blind, seeing = ParticleGNN(config).eval(), ParticleGNN(config.replace(scene_observation=True)).eval()
-    close(particles(blind, batch["obj_pos"]), particles(blind, moved))
-    assert not torch.allclose(particles(seeing, batch["obj_pos"]), particles(seeing, moved))
 
 
 def test_the_free_space_factor_weighs_down_placements_on_objects_and_off_the_table(config):

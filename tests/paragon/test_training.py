@@ -33,7 +33,7 @@ def ws(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
 
 def test_shipped_recipes_load_by_name_and_path() -> None:
     names = sorted(p.name for p in recipes().iterdir() if p.name.endswith(".toml"))
-    assert {"pretrain.toml", "pretrain_gpu.toml"} <= set(names)
+    assert {"pretrain.toml", "pretrain_gpu.toml", "paper.toml"} <= set(names)
     cpu = load_recipe("pretrain")
     config = cpu.model_config()
     assert (config.num_particles, config.gnn_iters, config.particle_dim) == (16, 4, 64)

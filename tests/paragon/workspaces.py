@@ -14,6 +14,7 @@ from pathlib import Path
 from paragon.training import DataRecipe, Recipe, TrainConfig
 from paragon_data.config import GenerateConfig
 from paragon_data.workspace import Workspace, init_workspace, open_workspace
+from tests.paragon.factories import PAPER_SWITCHES
 
 SMALL = GenerateConfig(image_width=160, image_height=120, seed=3, test_fraction=0.4, val_fraction=0.2)
 SCENES = 24
@@ -51,8 +52,13 @@ def copy_workspace(source: Path, target: Path) -> Workspace:
 
 
 def tiny_model(clip_dir: Path, **changes: object) -> dict[str, object]:
-    """``[model]`` overrides of a model small enough for unit tests."""
-    model: dict[str, object] = {
+    """``[model]`` overrides of the paper's model (``PAPER_SWITCHES``) small enough for unit tests."""
+    return {**PAPER_SWITCHES, "eval_particles": 0, **tiny_sizes(clip_dir), **changes}
+
+
+def tiny_sizes(clip_dir: Path) -> dict[str, object]:
+    """``[model]`` overrides that shrink any model to unit-test size (a tiny CLIP text encoder)."""
+    return {
         "text_encoder": "clip",
         "clip_name_or_path": str(clip_dir),
         "word_dim": 32,
@@ -70,8 +76,6 @@ def tiny_model(clip_dir: Path, **changes: object) -> dict[str, object]:
         "gnn_iters": 2,
         "particle_dim": 16,
     }
-    model.update(changes)
-    return model
 
 
 def tiny_recipe(clip_dir: Path, name: str = "tiny", **train: object) -> Recipe:
