@@ -1,5 +1,54 @@
 """paragon: the ParaGon model (soft parsing, visual grounding, particle graph network).
 
-It never imports the CLI; it reads placement tasks through a small documented data interface,
-so it can be used from a notebook as well as from ``paragon-data``.
+It never imports the CLI; it reads placement tasks through one documented data interface
+(``paragon_data.model_interface``, docs/model-interface.md), so it can be used from a notebook
+as well as from ``paragon-data``. The names below are its public API: the data side (``qc``,
+``report``, ``demo``, the CLI) imports only these, never a module's other helpers.
+
+Reading order for a newcomer: ``configuration_paragon`` (every setting, the shipped model as
+the defaults), ``parsing`` and ``encoders`` (the inputs), ``modeling_paragon`` (the model),
+``losses``, ``data`` (examples and batches), ``training`` (recipes, checkpoints, the loop),
+``evaluation`` and ``predict``.
 """
+
+from paragon.cache import Encoders
+from paragon.configuration_paragon import ParagonConfig
+from paragon.data import DataSelection, load_tasks, read_image
+from paragon.evaluation import evaluate, placements_for
+from paragon.finetune import finetune, finished_run, run_of_checkpoint
+from paragon.modeling_paragon import ParagonModel
+from paragon.predict import draw_particles, predict
+from paragon.training import (
+    Checkpoint,
+    Recipe,
+    inference_overrides,
+    load_checkpoint,
+    load_recipe,
+    resolve_checkpoint,
+    train,
+    workspace_path,
+)
+
+__all__ = [
+    "Checkpoint",
+    "DataSelection",
+    "Encoders",
+    "ParagonConfig",
+    "ParagonModel",
+    "Recipe",
+    "draw_particles",
+    "evaluate",
+    "finetune",
+    "finished_run",
+    "inference_overrides",
+    "load_checkpoint",
+    "load_recipe",
+    "load_tasks",
+    "placements_for",
+    "predict",
+    "read_image",
+    "resolve_checkpoint",
+    "run_of_checkpoint",
+    "train",
+    "workspace_path",
+]

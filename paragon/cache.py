@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 import numpy as np
 import torch
 
-from paragon_data.workspace import Workspace, atomic_write_bytes, atomic_write_text
+from paragon_data.model_interface import Workspace, atomic_write_bytes, atomic_write_text
 
 if TYPE_CHECKING:
     from paragon.configuration_paragon import ParagonConfig

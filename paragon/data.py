@@ -56,12 +56,21 @@ import torch
 
 from paragon.parsing import Parse, batch_parses
 from paragon.phrases import phrase_targets
-from paragon_data.camera import TABLE_TOP_Z, Camera
-from paragon_data.instructions import SOURCE as TEMPLATE_SOURCE
-from paragon_data.instructions import ObjectWords
-from paragon_data.programs import Program
-from paragon_data.relations import RELATIONS, Frame, Layout, arity, between_margin, pair_margin
-from paragon_data.workspace import Workspace, table_exists
+from paragon_data.model_interface import (
+    RELATIONS,
+    TABLE_TOP_Z,
+    TEMPLATE_SOURCE,
+    Camera,
+    Frame,
+    Layout,
+    ObjectWords,
+    Program,
+    Workspace,
+    arity,
+    between_margin,
+    pair_margin,
+    table_exists,
+)
 
 HUMAN_VIEW = "human_instructions"  # ingest's approved instructions written by people, with their split
 COLLECTED_VIEW = "collected_instructions"  # every approved collected instruction (people and simulated)

@@ -51,10 +51,7 @@ from paragon.data import (
     load_selection,
 )
 from paragon.training import Checkpoint, load_checkpoint, resolve_checkpoint, seed_for, shard_name, workspace_path
-from paragon_data.catalog import held_out_colours
-from paragon_data.cluster import check_backend
-from paragon_data.programs import METRICS, Program, scores
-from paragon_data.workspace import Workspace
+from paragon_data.model_interface import METRICS, Program, Workspace, check_backend, held_out_colours, scores
 
 CATEGORIES = ("single", "comp", "comp*")
 BOOTSTRAP = 1000  # resamples of the tasks behind each interval

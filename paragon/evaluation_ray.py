@@ -16,7 +16,7 @@ import numpy as np
 from paragon.data import Example
 from paragon.evaluation import Predictions, predict_examples
 from paragon.training import Checkpoint
-from paragon_data.cluster import RETRIES, ray_session
+from paragon_data.model_interface import RETRIES, ray_session
 
 SHARD_BATCHES = 8  # batches per task: big enough to keep a worker busy, small enough to spread
 

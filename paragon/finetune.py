@@ -38,7 +38,7 @@ from paragon.training import (
     train,
     workspace_path,
 )
-from paragon_data.workspace import Workspace, table_exists
+from paragon_data.model_interface import Workspace, table_exists
 
 COLLECTED_SOURCES = ("human", "collected", "simulated")
 DONE = ("finished", "stopped_early")

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from paragon.configuration_paragon import ParagonConfig
 from paragon.encoders import CropCNN
 from paragon.parsing import NUM_EDGE_TYPES, POS_TAGS
-from paragon_data.relations import COLLISION_CLEARANCE, RELATIONS
+from paragon_data.model_interface import COLLISION_CLEARANCE, RELATIONS
 
 
 def masked_softmax(logits: Tensor, mask: Tensor, dim: int = -1) -> Tensor:

@@ -32,8 +32,7 @@ import numpy as np
 import torch
 
 from paragon.parsing import Parse
-from paragon_data.instructions import RELATION_PHRASES, ObjectWords, copies_of, describe
-from paragon_data.programs import Program
+from paragon_data.model_interface import RELATION_PHRASES, ObjectWords, Program, copies_of, describe
 
 # The words of the relation phrasings that say where ("left", "front", "beside"), not the
 # function words around them ("to the ... of").

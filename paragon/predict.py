@@ -25,9 +25,7 @@ from paragon.cache import Encoders, attach_features
 from paragon.data import examples_for, read_image, text_hash
 from paragon.evaluation import predict_examples
 from paragon.training import load_checkpoint, resolve_checkpoint, seed_for
-from paragon_data.camera import TABLE_TOP_Z, Camera
-from paragon_data.programs import Program, holds, success
-from paragon_data.workspace import Workspace, atomic_write_bytes
+from paragon_data.model_interface import TABLE_TOP_Z, Camera, Program, Workspace, atomic_write_bytes, holds, success
 
 MIN_WIDTH = 640
 GREEN, ORANGE, WHITE = (40, 200, 60), (255, 150, 30), (255, 255, 255)

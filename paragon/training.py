@@ -53,8 +53,7 @@ import torch
 from paragon.cache import Encoders, attach_features
 from paragon.configuration_paragon import INFERENCE_FIELDS, ParagonConfig
 from paragon.data import DataSelection, Example, collate, load_selection
-from paragon_data import __version__
-from paragon_data.workspace import Workspace, WorkspaceError
+from paragon_data.model_interface import Workspace, WorkspaceError, __version__
 
 CHECKPOINT_FORMAT = "paragon-checkpoint/1"
 # The model's parts by attribute of ``ParagonModel`` (``train.freeze`` names them); a part the

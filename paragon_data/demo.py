@@ -347,7 +347,7 @@ def _split(ws: Workspace, config: DemoConfig) -> tuple[str, bool]:
 
 
 def _encoders(state: dict[str, Any], model_config: Any) -> Any:
-    from paragon.cache import Encoders
+    from paragon import Encoders
 
     if "encoders" not in state:
         state["encoders"] = Encoders(model_config)
@@ -355,8 +355,7 @@ def _encoders(state: dict[str, Any], model_config: Any) -> Any:
 
 
 def _train(ws: Workspace, config: DemoConfig, state: dict[str, Any], progress: bool, console: Any) -> tuple[str, bool]:
-    from paragon.finetune import finished_run
-    from paragon.training import load_recipe, resolve_checkpoint, train
+    from paragon import finished_run, load_recipe, resolve_checkpoint, train
 
     recipe = load_recipe(config.pretrain_recipe, config.pretrain_overrides()).with_overrides(
         max_steps=config.pretrain_steps
@@ -386,8 +385,7 @@ def _train(ws: Workspace, config: DemoConfig, state: dict[str, Any], progress: b
 def _finetune(
     ws: Workspace, config: DemoConfig, state: dict[str, Any], progress: bool, console: Any
 ) -> tuple[str, bool]:
-    from paragon.finetune import finetune
-    from paragon.training import load_recipe
+    from paragon import finetune, load_recipe
 
     recipe = load_recipe(config.finetune_recipe, config.finetune_overrides())
     result = finetune(
@@ -415,9 +413,7 @@ def _finetune(
 
 
 def _evaluate(ws: Workspace, config: DemoConfig, state: dict[str, Any]) -> tuple[str, bool]:
-    from paragon.data import DataSelection
-    from paragon.evaluation import evaluate
-    from paragon.training import workspace_path
+    from paragon import DataSelection, evaluate, workspace_path
 
     selections = [DataSelection(split="test", source=config.finetune_source), DataSelection(split="test")]
     state["evaluations"] = {}

@@ -1048,7 +1048,7 @@ def model_execution_check(
     review signal only, never a rejection.
     """
     try:
-        from paragon.evaluation import placements_for
+        from paragon import placements_for
     except ImportError as error:  # the model package is optional for the data side
         raise ValueError(f"qc --with-model needs the paragon model package: {error}") from error
     runnable = [a for a in answers if a[2].strip()]

@@ -297,7 +297,7 @@ def resolve_runs(workspace: Workspace, specs: Sequence[str]) -> tuple[list[EvalR
 
 
 def _checkpoint_evals(workspace: Workspace, con: Any, spec: str) -> list[EvalRef]:
-    from paragon.training import resolve_checkpoint, workspace_path
+    from paragon import resolve_checkpoint, workspace_path
 
     try:
         path = resolve_checkpoint(workspace, spec)
@@ -307,7 +307,7 @@ def _checkpoint_evals(workspace: Workspace, con: Any, spec: str) -> list[EvalRef
 
 
 def _annotate(con: Any, evals: Iterable[EvalRef], runs: dict[str, tuple]) -> None:
-    from paragon.finetune import run_of_checkpoint
+    from paragon import run_of_checkpoint
 
     for ev in evals:
         row = runs.get(ev.run_id)
@@ -395,7 +395,7 @@ def derived_metrics(con: Any, evals: Sequence[EvalRef]) -> list[Metric]:
 
 def training_runs_for(con: Any, evals: Sequence[EvalRef]) -> list[dict[str, Any]]:
     """The training runs of the evaluations and their ancestors, parents first."""
-    from paragon.finetune import run_of_checkpoint
+    from paragon import run_of_checkpoint
 
     wanted: list[str] = []
     for ev in evals:
@@ -467,7 +467,7 @@ def _checkpoint_step(con: Any, path: str) -> int | None:
     name = Path(path).name
     if name.startswith("step-") and name[5:-3].isdigit():
         return int(name[5:-3])
-    from paragon.finetune import run_of_checkpoint
+    from paragon import run_of_checkpoint
 
     run = run_of_checkpoint(con, path)
     if name == "best.pt" and run:
@@ -665,8 +665,7 @@ def gallery(workspace: Workspace, evals: Sequence[EvalRef], chosen: EvalRef, siz
     """The ``size`` best and worst examples of ``chosen`` (mean success over repeats), drawn."""
     import cv2
 
-    from paragon.data import load_tasks, read_image
-    from paragon.predict import draw_particles
+    from paragon import draw_particles, load_tasks, read_image
     from paragon_data.camera import TABLE_TOP_Z, Camera
     from paragon_data.programs import Program, holds
 

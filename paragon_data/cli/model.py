@@ -61,8 +61,8 @@ def train(
     \b
     Example: paragon-data train -w ws --recipe pretrain --max-steps 300
     """
-    from paragon.training import load_recipe
-    from paragon.training import train as run_training
+    from paragon import load_recipe
+    from paragon import train as run_training
 
     ws = _workspace_for_rank(workspace)
     quiet_transformers()
@@ -118,9 +118,8 @@ def evaluate(
     \b
     Example: paragon-data evaluate -w ws --ckpt pretrain-1a2b3c --split test --repeats 5
     """
-    from paragon.data import DataSelection
-    from paragon.evaluation import evaluate as run_evaluation
-    from paragon.training import inference_overrides
+    from paragon import DataSelection, inference_overrides
+    from paragon import evaluate as run_evaluation
     from paragon_data.cluster import session_for
 
     ws = load_workspace(workspace)
@@ -223,7 +222,7 @@ def predict(
     \b
     Example: paragon-data predict -w ws --ckpt pretrain-1a2b3c --task TASK_ID -i "put the mug left of the bowl"
     """
-    from paragon.predict import predict as run_predict
+    from paragon import predict as run_predict
 
     ws = load_workspace(workspace)
     quiet_transformers()

@@ -54,7 +54,7 @@ def finetune(
     \b
     Example: paragon-data finetune -w ws --from pretrain-1a2b3c --recipe human --source collected
     """
-    from paragon.finetune import finetune as run_finetune
+    from paragon import finetune as run_finetune
 
     ws = load_workspace(workspace)
     quiet_transformers()
