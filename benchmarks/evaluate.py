@@ -31,9 +31,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from train import generated  # noqa: E402  (benchmarks/train.py, beside this script)
 
+from paragon.checkpoint import load_checkpoint, resolve_checkpoint  # noqa: E402
 from paragon.data import DataSelection  # noqa: E402
 from paragon.evaluation import evaluate, predict_examples, prepared_examples, score  # noqa: E402
-from paragon.training import load_checkpoint, load_recipe, resolve_checkpoint, seed_for, train  # noqa: E402
+from paragon.recipe import load_recipe  # noqa: E402
+from paragon.seeding import seed_for  # noqa: E402
+from paragon.training import train  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
 

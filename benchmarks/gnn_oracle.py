@@ -44,7 +44,7 @@ from paragon.data import (  # noqa: E402
 from paragon.evaluation import summarise  # noqa: E402
 from paragon.losses import between_bce, factor_bce, mixture_nll  # noqa: E402
 from paragon.modeling_paragon import BETWEEN, ParticleGNN  # noqa: E402
-from paragon.training import load_recipe  # noqa: E402
+from paragon.recipe import load_recipe  # noqa: E402
 from paragon_data.programs import Program, clause_margins, success  # noqa: E402
 from paragon_data.relations import RELATIONS, clearance_margins, table_margin  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402

@@ -25,7 +25,7 @@ from paragon.configuration_paragon import ParagonConfig
 from paragon.losses import paragon_loss
 from paragon.modeling_paragon import ParagonModel
 from paragon.parsing import DEP_LABELS, POS_TAGS, Parse, batch_parses
-from paragon.training import load_recipe
+from paragon.recipe import load_recipe
 
 PAPER_RECIPE = Path(__file__).resolve().parents[1] / "finetune" / "paper.toml"
 SETTINGS = {

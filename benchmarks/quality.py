@@ -49,7 +49,8 @@ import torch  # noqa: E402
 from paragon.cache import Encoders  # noqa: E402
 from paragon.data import DataSelection  # noqa: E402
 from paragon.evaluation import EvaluationResult, evaluate  # noqa: E402
-from paragon.training import inference_overrides, load_recipe, prepare_examples  # noqa: E402
+from paragon.recipe import inference_overrides, load_recipe  # noqa: E402
+from paragon.training import prepare_examples  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
 RUNS = {"main": [], "no-soft-parsing": ["--set", "model.soft_parsing=false"]}  # run id: PREFIX-NAME

@@ -52,9 +52,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from paragon.cache import Encoders, attach_features  # noqa: E402
+from paragon.checkpoint import Checkpoint, load_checkpoint, resolve_checkpoint  # noqa: E402
 from paragon.data import DataSelection, Example, collate, load_selection  # noqa: E402
 from paragon.evaluation import category_of, predict_examples, score  # noqa: E402
-from paragon.training import Checkpoint, inference_overrides, load_checkpoint, resolve_checkpoint  # noqa: E402
+from paragon.recipe import inference_overrides  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
 

@@ -28,7 +28,8 @@ from memory import PeakMemory  # benchmarks/memory.py, beside this script
 from paragon.cache import Encoders, attach_features
 from paragon.data import DataSelection, load_selection
 from paragon.evaluation import evaluate
-from paragon.training import load_recipe, shard_name, train
+from paragon.recipe import load_recipe
+from paragon.training import shard_name, train
 from paragon_data.workspace import Workspace, init_workspace, open_workspace
 
 

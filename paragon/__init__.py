@@ -12,22 +12,15 @@ the defaults), ``parsing`` and ``encoders`` (the inputs), ``modeling_paragon`` (
 """
 
 from paragon.cache import Encoders
+from paragon.checkpoint import Checkpoint, load_checkpoint, resolve_checkpoint, workspace_path
 from paragon.configuration_paragon import ParagonConfig
 from paragon.data import DataSelection, load_tasks, read_image
 from paragon.evaluation import evaluate, placements_for
 from paragon.finetune import finetune, finished_run, run_of_checkpoint
 from paragon.modeling_paragon import ParagonModel
 from paragon.predict import draw_particles, predict
-from paragon.training import (
-    Checkpoint,
-    Recipe,
-    inference_overrides,
-    load_checkpoint,
-    load_recipe,
-    resolve_checkpoint,
-    train,
-    workspace_path,
-)
+from paragon.recipe import Recipe, inference_overrides, load_recipe
+from paragon.training import train
 
 __all__ = [
     "Checkpoint",

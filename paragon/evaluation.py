@@ -41,6 +41,7 @@ import pandas as pd
 import torch
 
 from paragon.cache import Encoders, attach_features
+from paragon.checkpoint import Checkpoint, load_checkpoint, resolve_checkpoint, workspace_path
 from paragon.data import (
     DataSelection,
     Example,
@@ -50,7 +51,8 @@ from paragon.data import (
     examples_for,
     load_selection,
 )
-from paragon.training import Checkpoint, load_checkpoint, resolve_checkpoint, seed_for, shard_name, workspace_path
+from paragon.seeding import seed_for
+from paragon.training import shard_name
 from paragon_data.model_interface import METRICS, Program, Workspace, check_backend, held_out_colours, scores
 
 CATEGORIES = ("single", "comp", "comp*")

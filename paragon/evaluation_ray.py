@@ -13,9 +13,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from paragon.checkpoint import Checkpoint
 from paragon.data import Example
 from paragon.evaluation import Predictions, predict_examples
-from paragon.training import Checkpoint
 from paragon_data.model_interface import RETRIES, ray_session
 
 SHARD_BATCHES = 8  # batches per task: big enough to keep a worker busy, small enough to spread

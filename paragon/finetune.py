@@ -29,15 +29,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from paragon.checkpoint import resolve_checkpoint, workspace_path
 from paragon.data import count_instructions
-from paragon.training import (
-    Recipe,
-    TrainResult,
-    load_recipe,
-    resolve_checkpoint,
-    train,
-    workspace_path,
-)
+from paragon.recipe import Recipe, load_recipe
+from paragon.training import TrainResult, train
 from paragon_data.model_interface import Workspace, table_exists
 
 COLLECTED_SOURCES = ("human", "collected", "simulated")
@@ -113,7 +108,7 @@ def check_collected_data(workspace: Workspace, recipe: Recipe) -> tuple[int, int
 
 
 def planned_run_id(workspace: Workspace, recipe: Recipe, parent: str | Path, run_name: str | None = None) -> str:
-    """The run id ``train`` will use for this recipe and parent (as ``paragon.training`` derives it)."""
+    """The run id ``train`` will use for this recipe and parent (as ``paragon.training.plan_run`` derives it)."""
     parent_rel = workspace_path(workspace, resolve_checkpoint(workspace, parent))
     return run_name or f"{recipe.name}-{recipe.identity(parent_rel, recipe.data.selection())}"
 

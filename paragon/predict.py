@@ -22,9 +22,10 @@ import cv2
 import numpy as np
 
 from paragon.cache import Encoders, attach_features
+from paragon.checkpoint import load_checkpoint, resolve_checkpoint
 from paragon.data import examples_for, read_image, text_hash
 from paragon.evaluation import predict_examples
-from paragon.training import load_checkpoint, resolve_checkpoint, seed_for
+from paragon.seeding import seed_for
 from paragon_data.model_interface import TABLE_TOP_Z, Camera, Program, Workspace, atomic_write_bytes, holds, success
 
 MIN_WIDTH = 640

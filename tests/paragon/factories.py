@@ -7,7 +7,7 @@ import torch
 
 from paragon.configuration_paragon import ParagonConfig
 from paragon.parsing import DEP_LABELS, POS_TAGS, Parse, batch_parses
-from paragon.training import load_recipe
+from paragon.recipe import load_recipe
 
 # The paper's model (finetune/paper.toml) without its sizes: the unit tests start from it and
 # switch on the parts they test (the shipped model is ParagonConfig's defaults).

@@ -13,9 +13,11 @@ from pathlib import Path
 
 import pytest
 
+from paragon.checkpoint import load_checkpoint
 from paragon.data import DataSelection
 from paragon.evaluation import evaluate
-from paragon.training import DataRecipe, Recipe, TrainConfig, load_checkpoint, load_recipe, train
+from paragon.recipe import DataRecipe, Recipe, TrainConfig, load_recipe
+from paragon.training import train
 from paragon_data.workspace import Workspace
 from tests.paragon.workspaces import copy_workspace, generated_source, tiny_sizes
 

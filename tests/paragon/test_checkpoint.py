@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from paragon.training import load_checkpoint
+from paragon.checkpoint import load_checkpoint
 from tests.paragon.factories import make_batch
 
 # A tiny copy of the shipped recipe trained four steps by the code before the restructuring of

@@ -3,7 +3,7 @@ import math
 import pytest
 
 from paragon.configuration_paragon import REMOVED_SWITCHES, ParagonConfig
-from paragon.training import load_recipe
+from paragon.recipe import load_recipe
 
 
 def test_defaults_are_the_shipped_model_the_pretrain_recipe_trains():

@@ -14,6 +14,7 @@ import torch
 from typer.testing import CliRunner
 
 from paragon.cache import Encoders, attach_features
+from paragon.checkpoint import load_checkpoint, resolve_checkpoint
 from paragon.configuration_paragon import INFERENCE_FIELDS
 from paragon.data import OBSERVED_KEYS, DataSelection, collate, examples_for, load_examples
 from paragon.evaluation import (
@@ -28,7 +29,8 @@ from paragon.evaluation import (
     summarise,
 )
 from paragon.predict import predict
-from paragon.training import load_checkpoint, resolve_checkpoint, seed_for, train
+from paragon.seeding import seed_for
+from paragon.training import train
 from paragon_data.catalog import held_out_colours
 from paragon_data.cli import app
 from paragon_data.cli.model import evaluate as evaluate_command

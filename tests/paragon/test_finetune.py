@@ -8,10 +8,11 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from paragon.checkpoint import resolve_checkpoint
 from paragon.data import DataSelection, count_instructions
 from paragon.evaluation import evaluate
 from paragon.finetune import finetune, lineage
-from paragon.training import load_recipe, resolve_checkpoint
+from paragon.recipe import load_recipe
 from paragon_data.cli import app
 from paragon_data.workspace import Workspace
 from tests.paragon.workspaces import copy_workspace, generated_source, tiny_clip_dir, tiny_recipe

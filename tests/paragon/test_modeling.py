@@ -704,7 +704,7 @@ def test_a_few_steps_fit_a_batch(config):
 
 
 def test_added_relation_adapter_and_grounding_position_keep_the_parents_function(config, batch):
-    from paragon.training import load_parent
+    from paragon.checkpoint import load_parent
 
     torch.manual_seed(0)
     parent = ParagonModel(config).eval()
@@ -746,7 +746,7 @@ def test_grounding_position_prefers_one_direction_among_matching_objects(config)
 
 
 def test_a_parent_that_does_not_fit_is_a_clear_error(config):
-    from paragon.training import load_parent
+    from paragon.checkpoint import load_parent
 
     parent = ParagonModel(config.replace(relation_adapter=8)).state_dict()
     with pytest.raises(ValueError, match="adds or removes a part.*unexpected.*relation_adapter"):

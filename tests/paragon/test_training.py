@@ -9,18 +9,9 @@ import pytest
 import torch
 
 from finetune import recipes
-from paragon.training import (
-    Recipe,
-    TrainConfig,
-    WeightAverage,
-    batch_indices,
-    load_checkpoint,
-    load_recipe,
-    recipe_path,
-    resolve_checkpoint,
-    step_examples,
-    train,
-)
+from paragon.checkpoint import load_checkpoint, resolve_checkpoint
+from paragon.recipe import Recipe, TrainConfig, load_recipe, recipe_path
+from paragon.training import WeightAverage, batch_indices, step_examples, train
 from paragon_data.workspace import Workspace
 from tests.paragon.workspaces import copy_workspace, generated_source, tiny_recipe
 
@@ -95,7 +86,7 @@ def test_three_steps_checkpoint_log_and_resume(ws: Workspace, clip: Path) -> Non
     assert ckpt["recipe"] == recipe.to_dict() and ckpt["recipe"]["train"]["max_steps"] == 3
     assert ckpt["model_config"]["num_particles"] == 8 and "clip-text" in ckpt["encoder_id"]
     assert ckpt["data_selection"]["split"] == "train" and ckpt["data_selection"]["source"] == "template"
-    assert {"model_state", "optimizer_state", "rng"} <= set(ckpt)
+    assert {"model_state", "optimizer_state"} <= set(ckpt) and "rng" not in ckpt  # nothing draws from global state
     with ws.connect(read_only=True) as con:
         steps = [
             r[0]
@@ -230,3 +221,10 @@ def test_fine_tuning_starts_from_a_parent_and_records_it(ws: Workspace, clip: Pa
         ).fetchone()
     assert kind == "finetune" and parent_ckpt == ws.relative(parent.checkpoint)
     assert torch.load(child.checkpoint, weights_only=False)["parent_checkpoint"] == parent_ckpt
+
+
+def test_training_leaves_torchs_global_random_state_as_it_was(ws: Workspace, clip: Path) -> None:
+    torch.manual_seed(1234)
+    before = torch.get_rng_state()
+    train(ws, tiny_recipe(clip, name="noglobal", max_steps=1), progress=False)
+    assert torch.equal(torch.get_rng_state(), before)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from paragon.training import DataRecipe, Recipe, TrainConfig
+from paragon.recipe import DataRecipe, Recipe, TrainConfig
 from paragon_data.config import GenerateConfig
 from paragon_data.workspace import Workspace, init_workspace, open_workspace
 from tests.paragon.factories import PAPER_SWITCHES
