@@ -248,6 +248,20 @@ class Trainer:
     best_val: float = math.inf
     bad_evals: int = 0
 
+    def validate(
+        self, examples: Sequence[Example], config: ParagonConfig, cfg: TrainConfig, device: torch.device
+    ) -> float:
+        """The validation loss of the weights checkpoints hold (the average, with ``train.ema``)."""
+        with self.average.swapped() if self.average else nullcontext():
+            return validation_loss(self.model, examples, config, cfg.batch_size, device, cfg.seed)
+
+    def judge(self, val_loss: float) -> bool:
+        """Whether ``val_loss`` is the best yet; counts the validations since the best one."""
+        best = val_loss < self.best_val
+        self.best_val = val_loss if best else self.best_val
+        self.bad_evals = 0 if best else self.bad_evals + 1
+        return best
+
 
 def build_trainer(plan: RunPlan, cfg: TrainConfig, device: torch.device) -> Trainer:
     """A fresh model (weights from the run seed, or the parent's), or the run's latest checkpoint."""
@@ -408,13 +422,10 @@ def _train(
                 bar.update(step, last_loss, sps)
             val_loss, best = None, False
             if data.val and cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.max_steps):
-                with trainer.average.swapped() if trainer.average else nullcontext():
-                    val_loss = validation_loss(model, data.val, config, cfg.batch_size, device, cfg.seed)
+                val_loss = trainer.validate(data.val, config, cfg, device)
                 if dist.main:
                     record.log(step, "val", val_loss, {"loss": val_loss}, lr, None, time.perf_counter() - run_start)
-                best = val_loss < trainer.best_val
-                trainer.best_val = val_loss if best else trainer.best_val
-                trainer.bad_evals = 0 if best else trainer.bad_evals + 1
+                best = trainer.judge(val_loss)
                 stopped_early = bool(cfg.patience) and trainer.bad_evals >= cfg.patience
             out_of_time = bool(cfg.max_minutes) and time.perf_counter() - run_start >= 60 * cfg.max_minutes
             if dist.active:  # every rank stops at the same step
