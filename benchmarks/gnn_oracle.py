@@ -42,8 +42,9 @@ from paragon.data import (  # noqa: E402
     reference_targets,
 )
 from paragon.evaluation import summarise  # noqa: E402
+from paragon.factors import BETWEEN  # noqa: E402
+from paragon.gnn import ParticleGNN  # noqa: E402
 from paragon.losses import between_bce, factor_bce, mixture_nll  # noqa: E402
-from paragon.modeling_paragon import BETWEEN, ParticleGNN  # noqa: E402
 from paragon.recipe import load_recipe  # noqa: E402
 from paragon_data.programs import Program, clause_margins, success  # noqa: E402
 from paragon_data.relations import RELATIONS, clearance_margins, table_margin  # noqa: E402

@@ -19,7 +19,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from paragon.configuration_paragon import ParagonConfig
-from paragon.modeling_paragon import ParagonOutput, masked_logits
+from paragon.layers import masked_logits
+from paragon.modeling_paragon import ParagonOutput
 
 
 def mixture_nll(particles: Tensor, log_weights: Tensor, target: Tensor, sigma: float) -> Tensor:

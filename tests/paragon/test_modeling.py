@@ -4,22 +4,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from paragon.factors import BetweenFactor, RelationFactor
+from paragon.gnn import ParticleGNN, soft_resample
+from paragon.grounding import Grounding, close_duplicate_slots, exclude_subject
+from paragon.layers import masked_softmax
 from paragon.losses import mixture_nll, paragon_loss
-from paragon.modeling_paragon import (
-    BetweenFactor,
-    DependencyMPNN,
-    Grounding,
-    ParagonModel,
-    ParticleGNN,
-    RelationFactor,
-    SlotAttention,
-    SoftParser,
-    close_duplicate_slots,
-    exclude_subject,
-    masked_softmax,
-    soft_resample,
-)
+from paragon.modeling_paragon import ParagonModel
 from paragon.parsing import Parse, batch_parses
+from paragon.soft_parsing import DependencyMPNN, SlotAttention, SoftParser
 from paragon_data.relations import COLLISION_CLEARANCE, Frame, between_margin, pair_margin
 from tests.paragon.factories import collate, make_batch, make_example, small_config
 
@@ -632,7 +624,7 @@ def test_no_particles_is_one_deterministic_particle(config, batch):
 
 
 def test_resampling_switch(config, batch, monkeypatch):
-    import paragon.modeling_paragon as modeling
+    import paragon.gnn as gnn
 
     calls = []
 
@@ -640,7 +632,7 @@ def test_resampling_switch(config, batch, monkeypatch):
         calls.append(1)
         return soft_resample(*args)
 
-    monkeypatch.setattr(modeling, "soft_resample", counting)
+    monkeypatch.setattr(gnn, "soft_resample", counting)
     torch.manual_seed(0)
     with_resampling = ParagonModel(config).eval()
     torch.manual_seed(0)
