@@ -1,21 +1,109 @@
-"""The learnt factors on the target's placement besides the particles' own scores: the relation
-factor (each reference's offset, one relation of one object) and the between factor (pairs of
-slots that both name "between"). The free-space factor has no parameters and lives with the
-GNN (``ParticleGNN.free_space``).
+"""The target's factors: log-potentials on the placement that reweigh the GNN's particles.
 
-Notation: B batch, N slots, K particles, D particle dim, Dw word dim.
+Each factor is a :class:`TargetFactor`: ``log_potential(x, seen, scene)`` scores placements
+``x`` (B, K, 2) whose references (the objects particle k observes in each context node) stand at
+``seen`` (B, N, K, 2), reading what else it needs from :class:`FactorInputs`; the GNN sums the
+factors that are on (``ParticleGNN.factors``). Placements are detached in every factor: they
+reweigh, they never move a particle. Three factors, all ours (docs/model.md):
+
+- :class:`FreeSpaceFactor`: the placement is on the table and clear of every other object (no
+  parameters; the generator's rule, with soft edges);
+- :class:`RelationFactor`: each reference's offset stands in the slot's relation (learnt);
+- :class:`BetweenFactor`: the placement lies between the references of two slots that both
+  name "between" (learnt).
+
+Notation: B batch, N slots, O objects, K particles, D particle dim, Dw word dim.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from paragon_data.model_interface import RELATIONS
+from paragon.configuration_paragon import ParagonConfig
+from paragon_data.model_interface import COLLISION_CLEARANCE, RELATIONS
 
 
-class RelationFactor(nn.Module):
+@dataclass
+class FactorInputs:
+    """What the target's factors read of the scene and the parse, beside the placements."""
+
+    relation_emb: Tensor  # (B, N, Dw) each slot's relation phrase
+    gate: Tensor  # (B, N) how much each slot is a real reference
+    between_share: Tensor | None  # (B, N) the share of the gate naming "between" (with the between factor)
+    obj_pos: Tensor  # (B, O, 2) normalised
+    obj_radius: Tensor | None  # (B, O) table metres
+    obj_mask: Tensor  # (B, O) float
+    subject_belief: Tensor | None  # (B, O) the moved object's grounding
+    bounds: Tensor | None  # (B, 4) workspace bounds, table metres
+
+
+class TargetFactor(nn.Module):
+    """A log-potential on the target's placements (the interface the GNN loops over)."""
+
+    @property
+    def active(self) -> bool:
+        """Whether the factor weighs placements in the current mode."""
+        return True
+
+    def log_potential(self, x: Tensor, seen: Tensor, scene: FactorInputs) -> Tensor:
+        """(B, K) at placements x (B, K, 2), references at seen (B, N, K, 2)."""
+        raise NotImplementedError
+
+
+class FreeSpaceFactor(TargetFactor):
+    r"""The placement lies in free space on the table: the target node's observation factor,
+    which the paper's CRF leaves out (docs/model.md, "Free-space factor"; ours).
+
+    .. math::
+        \phi_k = \sum_m (1 - b^\text{subj}_m)\,\log\sigma\big((\lVert x_k - y_m\rVert
+            - r_m - r_\text{subj} - c)/\tau\big) + \log\sigma\big((\min_a (1 - |x_{k,a}|)
+            \tfrac{w_a}{2} - r_\text{subj})/\tau\big)
+
+    in table metres: :math:`r_m` object m's footprint radius, :math:`r_\text{subj}` the moved
+    object's (belief-weighted), :math:`c` the generator's clearance (``COLLISION_CLEARANCE``, the
+    one success demands), :math:`w_a` the workspace width along axis a, :math:`\tau`
+    ``free_space_temperature`` (in eval mode ``free_space_eval_temperature`` when set: sharper
+    edges, closer to the hard rule). It only reweighs: the placements are detached, so the
+    likelihood cannot move an unwanted particle into an object to silence it. With
+    ``eval_free_space`` off it is off in eval mode (an ablation).
+
+    Shapes:
+        x (B, K, 2), obj_pos (B, O, 2), obj_radius (B, O), obj_mask (B, O), subject (B, O),
+        bounds (B, 4) -> (B, K).
+    """
+
+    def __init__(self, config: ParagonConfig):
+        super().__init__()
+        self.taus = (config.free_space_temperature, config.free_space_eval_temperature or config.free_space_temperature)
+        self.at_eval = config.eval_free_space
+
+    @property
+    def active(self) -> bool:
+        return self.training or self.at_eval
+
+    def forward(
+        self, x: Tensor, obj_pos: Tensor, obj_radius: Tensor, obj_mask: Tensor, subject: Tensor, bounds: Tensor
+    ) -> Tensor:
+        x = x.detach()
+        half = (bounds[:, 1::2] - bounds[:, 0::2]) / 2  # (B, 2) metres per normalised unit
+        gap = ((x[:, :, None] - obj_pos[:, None]) * half[:, None, None]).norm(dim=-1)  # (B, K, O)
+        r_subject = (subject * obj_radius).sum(dim=-1)[:, None]  # (B, 1)
+        clear = gap - obj_radius[:, None] - r_subject[..., None] - COLLISION_CLEARANCE  # (B, K, O)
+        others = (1 - subject) * obj_mask  # (B, O)
+        tau = self.taus[0] if self.training else self.taus[1]
+        on_objects = (F.logsigmoid(clear / tau) * others[:, None]).sum(dim=-1)  # (B, K)
+        inside = ((1 - x.abs()) * half[:, None]).min(dim=-1).values - r_subject  # (B, K)
+        return on_objects + F.logsigmoid(inside / tau)
+
+    def log_potential(self, x: Tensor, seen: Tensor, scene: FactorInputs) -> Tensor:
+        return self(x, scene.obj_pos, scene.obj_radius, scene.obj_mask, scene.subject_belief, scene.bounds)
+
+
+class RelationFactor(TargetFactor):
     r"""The pairwise factor between the target and each context node, on their geometry: how
     well placement :math:`x_k` stands in relation :math:`r_n` to the object :math:`y_{n,k}` that
     particle k observes in node n (docs/model.md, "Relation factor"; ours):
@@ -52,6 +140,12 @@ class RelationFactor(nn.Module):
         s = self.logits(x.detach()[:, None] - seen, relation_emb)  # (B, N, K)
         return (F.logsigmoid(s) * gate[..., None]).sum(dim=1)  # (B, K)
 
+    def log_potential(self, x: Tensor, seen: Tensor, scene: FactorInputs) -> Tensor:
+        """Each slot weighed by its gate, less the share of it that names "between" (a relation
+        of two objects, :class:`BetweenFactor`'s) when that factor is on."""
+        one_object = scene.gate if scene.between_share is None else scene.gate * (1 - scene.between_share)
+        return self(x, seen, scene.relation_emb, one_object)
+
 
 BETWEEN = RELATIONS.index("between")
 
@@ -62,7 +156,7 @@ BETWEEN_FEATURES = 4
 BETWEEN_REACH = 4.0  # the pair-frame coordinates are clipped here (two slots on one object have no segment)
 
 
-class BetweenFactor(nn.Module):
+class BetweenFactor(TargetFactor):
     r"""The factor of "between A and B" (docs/model.md, "Between factor"; ours): how well
     placement :math:`x_k` lies between the objects :math:`y_{n,k}` and :math:`y_{m,k}` that
     particle k observes in two context nodes, for every pair n < m of nodes that both name
@@ -117,3 +211,6 @@ class BetweenFactor(nn.Module):
         n, m = torch.triu_indices(seen.shape[1], seen.shape[1], offset=1, device=seen.device)  # (P,) each
         s = self.logits(x.detach()[:, None], seen[:, n], seen[:, m])  # (B, P, K)
         return (F.logsigmoid(s) * (weight[:, n] * weight[:, m])[..., None]).sum(dim=1)  # (B, K)
+
+    def log_potential(self, x: Tensor, seen: Tensor, scene: FactorInputs) -> Tensor:
+        return self(x, seen, scene.gate * scene.between_share)

@@ -16,9 +16,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from paragon.configuration_paragon import ParagonConfig
-from paragon.factors import BetweenFactor, RelationFactor
+from paragon.factors import BetweenFactor, FactorInputs, FreeSpaceFactor, RelationFactor, TargetFactor
 from paragon.layers import mlp
-from paragon_data.model_interface import COLLISION_CLEARANCE
 
 
 def soft_resample(log_w: Tensor, alpha: float, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
@@ -80,10 +79,11 @@ class ParticleGNN(nn.Module):
     \exp \ell'_k`, where the anchor :math:`a_k` is 0 (the paper's decoder) or, with
     ``anchored_decoder``, the gate-weighted mean of particle k's observed object positions: the
     decoder then learns an offset from the references rather than an absolute place
-    (docs/model.md, "Anchored decoder"). With ``free_space`` the weights then get the free-space
-    factor, with ``relation_factor`` the :class:`RelationFactor` of each context node, and with
-    ``free_space_sampling`` evaluation draws its placements around the particles
-    (:meth:`sample_free_space`).
+    (docs/model.md, "Anchored decoder"). The weights then get the target's factors
+    (``paragon.factors``: the free-space factor, the :class:`RelationFactor` of each context node
+    and the :class:`BetweenFactor` of pairs of them, each a :class:`TargetFactor` the GNN sums
+    the log-potentials of), and with ``free_space_sampling`` evaluation draws its placements
+    around the particles (:meth:`sample_free_space`).
 
     Shapes:
         relation_emb (B, N, Dw), object_belief (B, N, O), obj_pos (B, O, 2), obj_box (B, O, 4),
@@ -119,14 +119,10 @@ class ParticleGNN(nn.Module):
         self.upd_out = nn.Linear(D, D)
         self.score_h, self.score_o, self.score_out = nn.Linear(D, D), nn.Linear(D, D, bias=False), nn.Linear(D, 1)
         self.decoder = nn.Linear(D, 2)
+        # The target's factors, in the order their log-potentials are summed (paragon.factors).
+        self.free_space = FreeSpaceFactor(config) if config.free_space else None
         self.relation = RelationFactor(config.word_dim, D) if config.relation_factor else None
         self.between = BetweenFactor(D) if config.between_factor else None
-        self.free_space_taus = (
-            (config.free_space_temperature, config.free_space_eval_temperature or config.free_space_temperature)
-            if config.free_space
-            else None
-        )  # (training, eval mode)
-        self.eval_free_space = config.eval_free_space
         self.sampling_std = config.free_space_sampling
         self.reset_parameters()
 
@@ -139,40 +135,6 @@ class ParticleGNN(nn.Module):
         Every network acts on each particle alone, so a model trained with few particles can
         infer with more (a finer approximation of the same posterior)."""
         return self.k_train if self.training else self.k_eval
-
-    def free_space(
-        self, x: Tensor, obj_pos: Tensor, obj_radius: Tensor, obj_mask: Tensor, subject: Tensor, bounds: Tensor
-    ) -> Tensor:
-        r"""Log-potential (B, K) of each placement lying in free space on the table: the target
-        node's observation factor, which the paper's CRF leaves out (docs/model.md, "Free-space
-        factor").
-
-        .. math::
-            \phi_k = \sum_m (1 - b^\text{subj}_m)\,\log\sigma\big((\lVert x_k - y_m\rVert
-                - r_m - r_\text{subj} - c)/\tau\big) + \log\sigma\big((\min_a (1 - |x_{k,a}|)
-                \tfrac{w_a}{2} - r_\text{subj})/\tau\big)
-
-        in table metres: :math:`r_m` object m's footprint radius, :math:`r_\text{subj}` the moved
-        object's (belief-weighted), :math:`c` the generator's clearance, :math:`w_a` the workspace
-        width along axis a, :math:`\tau` ``free_space_temperature`` (in eval mode
-        ``free_space_eval_temperature`` when set: sharper edges, closer to the hard rule). It
-        only reweighs: the placements are detached, so the likelihood cannot move an unwanted
-        particle into an object to silence it.
-
-        Shapes:
-            x (B, K, 2), obj_pos (B, O, 2), obj_radius (B, O), obj_mask (B, O), subject (B, O),
-            bounds (B, 4) -> (B, K).
-        """
-        x = x.detach()
-        half = (bounds[:, 1::2] - bounds[:, 0::2]) / 2  # (B, 2) metres per normalised unit
-        gap = ((x[:, :, None] - obj_pos[:, None]) * half[:, None, None]).norm(dim=-1)  # (B, K, O)
-        r_subject = (subject * obj_radius).sum(dim=-1)[:, None]  # (B, 1)
-        clear = gap - obj_radius[:, None] - r_subject[..., None] - COLLISION_CLEARANCE  # (B, K, O)
-        others = (1 - subject) * obj_mask  # (B, O)
-        tau = self.free_space_taus[0] if self.training else self.free_space_taus[1]
-        on_objects = (F.logsigmoid(clear / tau) * others[:, None]).sum(dim=-1)  # (B, K)
-        inside = ((1 - x.abs()) * half[:, None]).min(dim=-1).values - r_subject  # (B, K)
-        return on_objects + F.logsigmoid(inside / tau)
 
     def sample_free_space(
         self,
@@ -205,6 +167,11 @@ class ParticleGNN(nn.Module):
         noise = torch.randn(B, K, 2, generator=generator, device=particles.device, dtype=particles.dtype)
         x = (centre + self.sampling_std * noise).clamp(-0.999, 0.999)  # (B, K, 2) in the square
         return x, torch.log_softmax(phi(x, gather_particles(seen, picks)), dim=-1)
+
+    def factors(self) -> list[TargetFactor]:
+        """The target's factors that weigh placements now (the free-space factor may be off in
+        eval mode, ``eval_free_space``), in a fixed order."""
+        return [f for f in (self.free_space, self.relation, self.between) if f is not None and f.active]
 
     def decode(self, h_target: Tensor, anchor: Tensor) -> Tensor:
         """Placements (B, K, 2) in the normalised square from the target's particles (B, K, D)."""
@@ -299,26 +266,24 @@ class ParticleGNN(nn.Module):
                 h, upd_obs, score_obs, seen = (gather_particles(x, ancestors) for x in (h, upd_obs, score_obs, seen))
                 anchor = anchor.gather(1, ancestors[..., None].expand(-1, -1, 2))
         particles = self.decode(h[:, 0], anchor)  # (B, K, 2)
-        if self.free_space_taus is not None and (obj_radius is None or bounds is None or subject_belief is None):
+        if self.free_space is not None and (obj_radius is None or bounds is None or subject_belief is None):
             raise ValueError(
                 "free_space needs subject_belief (B, O), and obj_radius (B, O) and bounds (B, 4) from the batch"
             )
-
-        free_space = self.free_space_taus is not None and (self.training or self.eval_free_space)
+        scene = FactorInputs(
+            relation_emb, gate, between_share if self.between is not None else None,
+            obj_pos, obj_radius, obj_mask.float(), subject_belief, bounds,
+        )  # fmt: skip
+        factors = self.factors()
 
         def phi(x: Tensor, seen: Tensor) -> Tensor:
             """The target's factors (B, K) at placements x (B, K, 2) whose references stand at seen (B, N, K, 2)."""
             out = x.new_zeros(x.shape[:2])
-            if free_space:
-                out = out + self.free_space(x, obj_pos, obj_radius, obj_mask.float(), subject_belief, bounds)
-            if self.relation is not None:
-                one_object = gate if self.between is None else gate * (1 - between_share)  # (B, N)
-                out = out + self.relation(x, seen, relation_emb, one_object)
-            if self.between is not None:
-                out = out + self.between(x, seen, gate * between_share)
+            for factor in factors:
+                out = out + factor.log_potential(x, seen, scene)
             return out
 
-        if free_space or self.relation is not None:  # between_factor comes with relation_factor
+        if factors:
             log_w = torch.log_softmax(log_w + phi(particles, seen), dim=-1)
             if self.sampling_std and not self.training:
                 particles, log_w = self.sample_free_space(particles, log_w, seen, phi, generator)

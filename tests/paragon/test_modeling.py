@@ -755,3 +755,17 @@ def test_masked_softmax_of_an_empty_row_is_zero():
     out = masked_softmax(torch.randn(2, 3), torch.tensor([[True, False, True], [False, False, False]]))
     close(out[0].sum(), torch.tensor(1.0))
     assert (out[1] == 0).all() and out[0, 1] == 0
+
+
+def test_the_gnn_loops_over_the_factors_that_are_on_in_a_fixed_order(config):
+    from paragon.factors import BetweenFactor, FreeSpaceFactor, RelationFactor, TargetFactor
+
+    shipped = config.replace(free_space=True, relation_factor=True, relation_supervision=True, between_factor=True)
+    gnn = ParticleGNN(shipped)
+    assert [type(f) for f in gnn.train().factors()] == [FreeSpaceFactor, RelationFactor, BetweenFactor]
+    assert all(isinstance(f, TargetFactor) for f in gnn.factors())
+    assert [type(f) for f in ParticleGNN(shipped.replace(eval_free_space=False)).eval().factors()] == [
+        RelationFactor,
+        BetweenFactor,
+    ]
+    assert ParticleGNN(config).factors() == []
