@@ -6,9 +6,11 @@ as well as from ``paragon-data``. The names below are its public API: the data s
 ``report``, ``demo``, the CLI) imports only these, never a module's other helpers.
 
 Reading order for a newcomer: ``configuration_paragon`` (every setting, the shipped model as
-the defaults), ``parsing`` and ``encoders`` (the inputs), ``modeling_paragon`` (the model),
-``losses``, ``data`` (examples and batches), ``training`` (recipes, checkpoints, the loop),
-``evaluation`` and ``predict``.
+the defaults), ``parsing`` and ``encoders`` (the inputs), the model's parts ``soft_parsing``,
+``grounding``, ``factors`` and ``gnn`` (with ``layers``, the blocks they share) and
+``modeling_paragon`` (the model that composes them), ``losses``, ``data`` (examples and
+batches), then training: ``recipe``, ``checkpoint``, ``runs`` and ``training`` (the loop), and
+last ``evaluation`` and ``predict``.
 """
 
 from paragon.cache import Encoders
