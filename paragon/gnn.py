@@ -126,8 +126,9 @@ class ParticleGNN(nn.Module):
         self.sampling_std = config.free_space_sampling
         self.reset_parameters()
 
-    def reset_parameters(self) -> None:
-        nn.init.normal_(self.target_obs, std=0.02)
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """The target's stand-in observation (from ``generator`` when given)."""
+        nn.init.normal_(self.target_obs, std=0.02, generator=generator)
 
     @property
     def K(self) -> int:

@@ -43,7 +43,8 @@ class Grounding(nn.Module):
         self.scale_init, self.scale_max = config.logit_scale_init, config.logit_scale_max
         self.reset_parameters()
 
-    def reset_parameters(self) -> None:
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """The temperature's start, and the position term at zero (``generator`` is unused)."""
         nn.init.constant_(self.logit_scale, self.scale_init)
         if self.position is not None:
             zero_linear(self.position)

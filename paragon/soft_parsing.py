@@ -53,10 +53,17 @@ class DependencyMPNN(nn.Module):
         self.update = nn.ModuleList(mlp(2 * dim, dim, dim) for _ in range(config.mpnn_layers))
         self.norm = nn.ModuleList(nn.LayerNorm(dim) for _ in range(config.mpnn_layers))
         self.words = (
-            nn.Sequential(nn.LayerNorm(config.word_dim), zero_linear(nn.Linear(config.word_dim, dim)))
+            nn.Sequential(nn.LayerNorm(config.word_dim), nn.Linear(config.word_dim, dim))
             if config.parser_words
             else None
         )
+        self.reset_parameters()
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """The word projection, when there is one, starts at zero: the word-blind parser
+        (``generator`` is unused)."""
+        if self.words is not None:
+            zero_linear(self.words[1])
 
     def forward(
         self, pos_ids: Tensor, token_mask: Tensor, edge_index: Tensor, edge_type: Tensor, word_emb: Tensor | None = None
@@ -109,8 +116,9 @@ class SlotAttention(nn.Module):
         self.mlp = mlp(dim, 2 * dim, dim)
         self.reset_parameters()
 
-    def reset_parameters(self) -> None:
-        nn.init.xavier_uniform_(self.slots_mu)
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """The slots' initial means and their spread (from ``generator`` when given)."""
+        nn.init.xavier_uniform_(self.slots_mu, generator=generator)
         nn.init.constant_(self.slots_log_sigma, math.log(0.1))
 
     def forward(
@@ -274,7 +282,8 @@ class RelationAdapter(nn.Module):
         )
         self.reset_parameters()
 
-    def reset_parameters(self) -> None:
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """The identity: the last layer at zero (``generator`` is unused)."""
         zero_linear(self.net[-1])
 
     def forward(self, relation_emb: Tensor) -> Tensor:

@@ -8,9 +8,9 @@ draws on: the batch order, the weight average, frozen parts and the validation l
 
 **Determinism and resumption.** Batch ``s`` is drawn from the permutation of epoch ``e`` seeded
 by (seed, e), and the random draws of step ``s`` (particles, resampling, slot noise) come from a
-``torch.Generator`` seeded by (seed, s, rank) (``paragon.seeding``); the initial weights are
-drawn inside a fork of torch's random state seeded by the run seed, which leaves the caller's
-state as it was. Nothing reads torch's global random state, so a resumed run takes the same
+``torch.Generator`` seeded by (seed, s, rank) (``paragon.seeding``); the initial weights from
+one seeded by the run seed (``paragon.initialisation``). Nothing reads torch's global random
+state, so a resumed run takes the same
 batches and draws as an uninterrupted one, and re-running with ``resume=True`` continues from
 the run's latest checkpoint.
 
@@ -43,6 +43,7 @@ from paragon.checkpoint import (
 from paragon.configuration_paragon import ParagonConfig
 from paragon.data import DataSelection, Example, collate, load_selection
 from paragon.distributed import Distributed, device_for
+from paragon.initialisation import initial_model
 from paragon.losses import paragon_loss
 from paragon.modeling_paragon import ParagonModel
 from paragon.progress import progress_bar
@@ -265,9 +266,7 @@ class Trainer:
 
 def build_trainer(plan: RunPlan, cfg: TrainConfig, device: torch.device) -> Trainer:
     """A fresh model (weights from the run seed, or the parent's), or the run's latest checkpoint."""
-    with torch.random.fork_rng(devices=[]):  # initial weights depend on the run seed only
-        torch.manual_seed(seed_for(cfg.seed, 0xC0FFEE))
-        model = ParagonModel(plan.config)
+    model = initial_model(plan.config, torch.Generator().manual_seed(seed_for(cfg.seed, 0xC0FFEE)))
     if plan.parent_state is not None:
         load_parent(model, plan.parent_state["model_state"], plan.parent)
     model.to(device)

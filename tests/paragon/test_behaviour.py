@@ -21,11 +21,15 @@ from paragon.training import train
 from paragon_data.workspace import Workspace
 from tests.paragon.workspaces import copy_workspace, generated_source, tiny_sizes
 
-# Recorded on main before the restructuring of issue #31 (tiny shipped recipe, seed 5, 4 steps).
-LOSSES = [53.319644927978516, 40.584564208984375, 53.17567443847656, 32.336246490478516]
-SUCCESS = {"overall:all": 0.21707000307194396, "category:comp": 0.3496092199082882,
-           "category:comp*": 0.26413903975765396, "category:single": 0.0973311673905745}  # fmt: skip
-WEIGHT_SUM = 6146.401450171823  # the sum of |w| over every weight tensor
+# Recorded on main before the restructuring of issue #31 (tiny shipped recipe, seed 5, 4 steps):
+# losses 53.3196, 40.5846, 53.1757, 32.3362; |w| sum 6146.4015; success 0.21707 overall. Every
+# step of the restructuring reproduced them with bit-identical weights until the initial weights
+# came from an explicit generator (paragon.initialisation) instead of torch's global state: the
+# same distributions drawn from another stream, so these figures were recorded again then.
+LOSSES = [51.749507904052734, 35.96475601196289, 40.20683288574219, 39.26577377319336]
+SUCCESS = {"overall:all": 0.20566986197965237, "category:comp": 0.1418227735691654,
+           "category:comp*": 0.3534892396392184, "category:single": 0.1496883358135997}  # fmt: skip
+WEIGHT_SUM = 6146.718866614479  # the sum of |w| over every weight tensor
 
 
 @pytest.fixture(scope="module")
