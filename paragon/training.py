@@ -4,7 +4,8 @@ The parts of a run each have their module: the recipe (``paragon.recipe``: what 
 what data, how), checkpoints (``paragon.checkpoint``: save, resolve, load), the run's rows in
 the workspace database (``paragon.runs``), several processes (``paragon.distributed``) and the
 progress bar (``paragon.progress``). This module holds the loop (:func:`train`) and what it
-draws on: the batch order, the weight average, frozen parts and the validation loss.
+draws on: the batch order, frozen parts and the validation loss (the weight average of
+``train.ema`` is ``paragon.averaging``).
 
 **Determinism and resumption.** Batch ``s`` is drawn from the permutation of epoch ``e`` seeded
 by (seed, e), and the random draws of step ``s`` (particles, resampling, slot noise) come from a
@@ -23,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from contextlib import contextmanager, nullcontext
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -31,6 +32,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import torch
 
+from paragon.averaging import WeightAverage
 from paragon.cache import Encoders, attach_features
 from paragon.checkpoint import (
     CHECKPOINT_FORMAT,
@@ -81,50 +83,6 @@ def freeze_parts(model: torch.nn.Module, freeze: Sequence[str], unfreeze: Sequen
             model.get_submodule(name).requires_grad_(True)
         except AttributeError:
             raise ValueError(f"train.unfreeze: the model has no sub-module {name!r}") from None
-
-
-class WeightAverage:
-    """An exponential moving average of a model's trained parameters (``train.ema``).
-
-    The decay ramps up as ``(1 + step) / (10 + step)`` until it reaches ``decay``, so that the
-    first steps are not pinned to the starting weights. Frozen parameters never change and are
-    not copied.
-    """
-
-    def __init__(self, model: torch.nn.Module, decay: float) -> None:
-        self.decay = decay
-        self.params = {name: p for name, p in model.named_parameters() if p.requires_grad}
-        self.average = {name: p.detach().clone() for name, p in self.params.items()}
-
-    @torch.no_grad()
-    def update(self, step: int) -> None:
-        """Fold in the weights after optimiser step ``step`` (0-based)."""
-        weight = 1.0 - min(self.decay, (1 + step) / (10 + step))
-        for name, p in self.params.items():
-            self.average[name].lerp_(p.detach(), weight)
-
-    def load(self, state: Mapping[str, torch.Tensor]) -> None:
-        """Take the average from a checkpoint's ``model_state`` (a resumed run)."""
-        for name, value in self.average.items():
-            value.copy_(state[name])
-
-    def state_dict(self, model: torch.nn.Module) -> dict[str, torch.Tensor]:
-        """``model``'s state dict with the averaged parameters in place of the trained ones."""
-        return {**model.state_dict(), **self.average}
-
-    @contextmanager
-    def swapped(self):
-        """The average inside the model for the ``with`` body; the trained weights after it."""
-        trained = {name: p.detach().clone() for name, p in self.params.items()}
-        with torch.no_grad():
-            for name, p in self.params.items():
-                p.copy_(self.average[name])
-        try:
-            yield
-        finally:
-            with torch.no_grad():
-                for name, p in self.params.items():
-                    p.copy_(trained[name])
 
 
 def batch_indices(n: int, batch_size: int, step: int, seed: int) -> np.ndarray:

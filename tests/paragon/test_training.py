@@ -9,9 +9,10 @@ import pytest
 import torch
 
 from finetune import recipes
+from paragon.averaging import WeightAverage
 from paragon.checkpoint import load_checkpoint, resolve_checkpoint
 from paragon.recipe import Recipe, TrainConfig, load_recipe, recipe_path
-from paragon.training import WeightAverage, batch_indices, step_examples, train
+from paragon.training import batch_indices, step_examples, train
 from paragon_data.workspace import Workspace
 from tests.paragon.workspaces import copy_workspace, generated_source, tiny_recipe
 
