@@ -42,7 +42,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from train import generated  # noqa: E402  (benchmarks/train.py, beside this script)
 
-from paragon import modeling_paragon  # noqa: E402
+from paragon import gnn  # noqa: E402
+from paragon.checkpoint import load_checkpoint, resolve_checkpoint  # noqa: E402
 from paragon.data import DataSelection  # noqa: E402
 from paragon.evaluation import (  # noqa: E402
     evaluate,
@@ -53,7 +54,9 @@ from paragon.evaluation import (  # noqa: E402
     store_evaluation,
     summarise,
 )
-from paragon.training import load_checkpoint, load_recipe, resolve_checkpoint, seed_for, train  # noqa: E402
+from paragon.recipe import load_recipe  # noqa: E402
+from paragon.seeding import seed_for  # noqa: E402
+from paragon.training import train  # noqa: E402
 from paragon_data.programs import METRICS, Program, scores  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
@@ -95,12 +98,12 @@ def gather_along_k(x: torch.Tensor, ancestors: torch.Tensor) -> torch.Tensor:
 
 @contextlib.contextmanager
 def previous_gather():
-    kept = modeling_paragon.gather_particles
-    modeling_paragon.gather_particles = gather_along_k
+    kept = gnn.gather_particles
+    gnn.gather_particles = gather_along_k
     try:
         yield
     finally:
-        modeling_paragon.gather_particles = kept
+        gnn.gather_particles = kept
 
 
 def previous_predictions(checkpoint, examples, seeds, batch_size):

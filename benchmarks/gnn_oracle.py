@@ -42,9 +42,10 @@ from paragon.data import (  # noqa: E402
     reference_targets,
 )
 from paragon.evaluation import summarise  # noqa: E402
+from paragon.factors import BETWEEN  # noqa: E402
+from paragon.gnn import ParticleGNN  # noqa: E402
 from paragon.losses import between_bce, factor_bce, mixture_nll  # noqa: E402
-from paragon.modeling_paragon import BETWEEN, ParticleGNN  # noqa: E402
-from paragon.training import load_recipe  # noqa: E402
+from paragon.recipe import load_recipe  # noqa: E402
 from paragon_data.programs import Program, clause_margins, success  # noqa: E402
 from paragon_data.relations import RELATIONS, clearance_margins, table_margin  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
@@ -54,7 +55,7 @@ EMBED = 64  # the relation names' embedding width (stands in for word_dim)
 # The recipe's [model] fields that shape the GNN (the rest is language and vision).
 GNN_FIELDS = (
     "num_particles", "eval_particles", "gnn_iters", "particle_dim", "particle_init_std", "anchored_decoder",
-    "scene_observation", "free_space", "free_space_temperature", "free_space_eval_temperature",
+    "free_space", "free_space_temperature", "free_space_eval_temperature",
     "free_space_sampling", "alpha_train", "alpha_eval", "sigma", "relation_factor", "relation_factor_weight",
     "particles", "resampling", "between_factor",
 )  # fmt: skip

@@ -49,6 +49,7 @@ import pyarrow as pa
 import torch
 
 from paragon.cache import Encoders, attach_features
+from paragon.checkpoint import Checkpoint, load_checkpoint, resolve_checkpoint, workspace_path
 from paragon.data import (
     DataSelection,
     Example,
@@ -59,11 +60,9 @@ from paragon.data import (
     load_selection,
 )
 from paragon.modeling_paragon import ParagonOutput
-from paragon.training import Checkpoint, load_checkpoint, resolve_checkpoint, seed_for, shard_name, workspace_path
-from paragon_data.catalog import held_out_colours
-from paragon_data.cluster import check_backend
-from paragon_data.programs import METRICS, Program, repeat_scores
-from paragon_data.workspace import Workspace
+from paragon.seeding import seed_for
+from paragon.training import shard_name
+from paragon_data.model_interface import METRICS, Program, Workspace, check_backend, held_out_colours, repeat_scores
 
 CATEGORIES = ("single", "comp", "comp*")
 BOOTSTRAP = 1000  # resamples of the tasks behind each interval

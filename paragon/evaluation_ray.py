@@ -15,10 +15,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from paragon.checkpoint import Checkpoint
 from paragon.data import Example
 from paragon.evaluation import Predictions, predict_repeats
-from paragon.training import Checkpoint
-from paragon_data.cluster import RETRIES, ray_session
+from paragon_data.model_interface import RETRIES, ray_session
 
 SHARD_BATCHES = 8  # batches per task at most: big enough to keep a worker busy, small enough to spread
 

@@ -300,7 +300,7 @@ def resolve_runs(workspace: Workspace, specs: Sequence[str]) -> tuple[list[EvalR
 
 
 def _checkpoint_evals(workspace: Workspace, con: Any, spec: str) -> list[EvalRef]:
-    from paragon.training import resolve_checkpoint, workspace_path
+    from paragon import resolve_checkpoint, workspace_path
 
     try:
         path = resolve_checkpoint(workspace, spec)
@@ -310,7 +310,7 @@ def _checkpoint_evals(workspace: Workspace, con: Any, spec: str) -> list[EvalRef
 
 
 def _annotate(con: Any, evals: Iterable[EvalRef], runs: dict[str, tuple]) -> None:
-    from paragon.finetune import run_of_checkpoint
+    from paragon import run_of_checkpoint
 
     for ev in evals:
         row = runs.get(ev.run_id)
@@ -398,7 +398,7 @@ def derived_metrics(con: Any, evals: Sequence[EvalRef]) -> list[Metric]:
 
 def training_runs_for(con: Any, evals: Sequence[EvalRef]) -> list[dict[str, Any]]:
     """The training runs of the evaluations and their ancestors, parents first."""
-    from paragon.finetune import run_of_checkpoint
+    from paragon import run_of_checkpoint
 
     wanted: list[str] = []
     for ev in evals:
@@ -470,7 +470,7 @@ def _checkpoint_step(con: Any, path: str) -> int | None:
     name = Path(path).name
     if name.startswith("step-") and name[5:-3].isdigit():
         return int(name[5:-3])
-    from paragon.finetune import run_of_checkpoint
+    from paragon import run_of_checkpoint
 
     run = run_of_checkpoint(con, path)
     if name == "best.pt" and run:
@@ -668,8 +668,7 @@ def gallery(workspace: Workspace, evals: Sequence[EvalRef], chosen: EvalRef, siz
     """The ``size`` best and worst examples of ``chosen`` (mean success over repeats), drawn."""
     import cv2
 
-    from paragon.data import load_tasks, read_image
-    from paragon.predict import draw_particles
+    from paragon import draw_particles, load_tasks, read_image
     from paragon_data.camera import TABLE_TOP_Z, Camera
     from paragon_data.programs import Program, holds
 
@@ -830,11 +829,11 @@ def human_row(con: Any, selection: dict[str, Any]) -> dict[str, Any] | None:
     """The human ceiling of one data selection, in the cells of Table II: the share of
     verifications that placed the object where the program holds (``verifications.success``;
     "cannot follow" and "several fit" count as not followed), per category and ambiguity, each
-    with a 95% bootstrap interval over tasks (``paragon.evaluation.bootstrap_interval``, as the
+    with a 95% bootstrap interval over tasks (``paragon.bootstrap_interval``, as the
     model's). Collected selections read people's instructions of that human split, template
     ones the verify gold units (the tasks' templated instructions) of that split. None when no
     verification falls in the selection."""
-    from paragon.evaluation import bootstrap_interval
+    from paragon import bootstrap_interval
 
     source = selection.get("source", "template")
     writers = {"human": ("human",), "simulated": ("simulated",), "collected": ("human", "simulated")}.get(source)

@@ -25,9 +25,10 @@ reason; a verifier who wrote the instruction (WorkerId = the unit's author) is s
 ``self_verification = true`` and never counted.
 
 **Summaries** (``prepare_qc``: temporary tables QC joins): per instruction, how many counted
-verifiers followed it (self-verifications and verifiers whose gold record flags them aside); per worker, their verify gold units and how often their own instructions
-were followed; per verify assignment, its failed gold units and self-verifications. The policy
-QC applies to them is stated here too (``WAIVABLE_RULES``, ``assignment_decision_sql``).
+verifiers followed it (self-verifications and verifiers whose gold record flags them aside); per
+worker, their verify gold units and how often their own instructions were followed; per verify
+assignment, its failed gold units and self-verifications. The policy QC applies to them is
+stated here too (``WAIVABLE_RULES``, ``assignment_decision_sql``).
 """
 
 from __future__ import annotations

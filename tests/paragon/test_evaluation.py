@@ -14,6 +14,7 @@ import torch
 from typer.testing import CliRunner
 
 from paragon.cache import Encoders, attach_features
+from paragon.checkpoint import load_checkpoint, resolve_checkpoint
 from paragon.configuration_paragon import INFERENCE_FIELDS
 from paragon.data import OBSERVED_KEYS, DataSelection, collate, examples_for, load_examples
 from paragon.evaluation import (
@@ -33,7 +34,8 @@ from paragon.evaluation import (
     summarise,
 )
 from paragon.predict import predict
-from paragon.training import load_checkpoint, resolve_checkpoint, seed_for, train
+from paragon.seeding import seed_for
+from paragon.training import train
 from paragon_data.catalog import held_out_colours
 from paragon_data.cli import app
 from paragon_data.cli.model import evaluate as evaluate_command
@@ -57,7 +59,6 @@ def checkpoint(ws: Workspace, clip: Path) -> Path:
 # Every switch of the shipped recipe that reads the objects' places or radii at inference.
 SHIPPED_SWITCHES = dict(
     anchored_decoder=True,
-    scene_observation=True,
     grounding_position=True,
     free_space=True,
     free_space_eval_temperature=0.0005,
@@ -374,7 +375,7 @@ def test_an_empty_and_a_very_long_text_keep_their_batch_working(ws: Workspace, c
     assert len(given[1].parse) == 0 and given[1].word_emb.shape == (0, model.word_dim)
     assert len(given[2].parse) == model.max_tokens and given[2].parse.dropped > 2000
     batch = collate(given, supervision=False)
-    assert batch["tree_path"].shape == (3, model.max_tokens, model.max_tokens)
+    assert batch["pos_ids"].shape == (3, model.max_tokens)
     assert batch["word_emb"].shape == (3, model.max_tokens, model.word_dim)
 
 
@@ -489,7 +490,7 @@ def test_evaluate_help_names_every_inference_setting() -> None:
 def reference_predictions(checkpoint, examples, seed: int, batch_size: int) -> Predictions:
     """One full forward pass per batch (parser and grounding included), the GNN's particles
     reindexed with ``torch.gather``: how evaluation predicted before batches were encoded once."""
-    from paragon import modeling_paragon
+    from paragon import gnn
     from paragon.data import denormalise
 
     def gather_along_k(x: torch.Tensor, ancestors: torch.Tensor) -> torch.Tensor:
@@ -498,7 +499,7 @@ def reference_predictions(checkpoint, examples, seed: int, batch_size: int) -> P
 
     model = checkpoint.model.eval()
     particles, weights = [], []
-    kept, modeling_paragon.gather_particles = modeling_paragon.gather_particles, gather_along_k
+    kept, gnn.gather_particles = gnn.gather_particles, gather_along_k
     try:
         with torch.no_grad():
             for start in range(0, len(examples), batch_size):
@@ -511,7 +512,7 @@ def reference_predictions(checkpoint, examples, seed: int, batch_size: int) -> P
                 particles.append(denormalise(out.particles.double(), bounds[:, None, :]).numpy())
                 weights.append(out.log_weights.double().exp().numpy())
     finally:
-        modeling_paragon.gather_particles = kept
+        gnn.gather_particles = kept
     return Predictions(np.concatenate(particles), np.concatenate(weights))
 
 
