@@ -100,11 +100,11 @@ def make_workspace(root: Path, n_tasks: int, pairs: int, rng: np.random.Generato
         con.execute(
             'INSERT INTO tasks SELECT task_id, scene_id, 0, \'{"target": 0, "clauses": []}\', 1, relation, NULL, '
             "NULL, relation, 'single', false, false, 'train', 0, 0, 0.1, 0.1, 0.7, [0, 0, 0, 1], 10, 10, 20, 20, "
-            "0.02, 0, 0 FROM bench_tasks"
+            "0.02, 0, 0, 0 FROM bench_tasks"
         )
         n_hits = n_tasks // pairs
         con.execute(
-            "INSERT INTO hit_batches VALUES (?, ?, 'hits/bench', '{}', ?, 3, 1.0, ?, ?, 0)",
+            "INSERT INTO hit_batches VALUES (?, ?, 'hits/bench', '{}', ?, 3, 1.0, ?, ?, 0, 'write')",
             [BATCH, datetime(2026, 1, 1), pairs, n_hits, n_hits * pairs],
         )
         con.execute(
