@@ -257,6 +257,7 @@ class QCResult:
     model_checkpoint: str | None = None
     n_model_checked: int = 0  # answers the model check ran on (``qc_model_checks`` rows)
     n_model_unrun: int = 0  # answers it could not run on (no text to read)
+    n_model_below: int = 0  # checked answers whose success is under MODEL_CHECK_PASS (some waived by verification)
     n_semantic_checked: int = 0  # answers off_topic_semantic compared (``semantic`` on)
     # the verification round (``paragon_data.verification.verification_counts``)
     verification: dict[str, int] = field(default_factory=dict)
@@ -374,6 +375,7 @@ def run_qc(
         model_checkpoint=model_checkpoint,
         n_model_checked=len(model_scores),
         n_model_unrun=n_unrun,
+        n_model_below=sum(1 for v in model_scores.values() if v < MODEL_CHECK_PASS),
         n_semantic_checked=sum(1 for r in semantic if r[1] is not None and r[2] is not None),
         verification=verified,
     )

@@ -186,8 +186,9 @@ def qc(
     )
     if with_model is not None:
         console.print(
-            f"  model check: {result.n_model_checked} answers checked, {result.flags.get('model_check', 0)} below "
-            f"{MODEL_CHECK_PASS:g} sent to review, {result.n_model_unrun} could not be run (no text)",
+            f"  model check: {result.n_model_checked} answers checked, {result.n_model_below} below "
+            f"{MODEL_CHECK_PASS:g}, {result.flags.get('model_check', 0)} of them sent to review (the others "
+            f"followed by verifiers), {result.n_model_unrun} could not be run (no text)",
             highlight=False,
             soft_wrap=True,
         )

@@ -33,16 +33,31 @@ def test_qc_with_a_real_checkpoint_checks_every_kept_answer(ws: Workspace, tmp_p
             "SELECT d.decision FROM qc_answer_decisions d JOIN qc_flags f USING (answer_id) "
             "GROUP BY d.answer_id, d.decision HAVING list(DISTINCT f.rule) = ['model_check']"
         ).fetchall()
-        flagged = con.execute("SELECT count(*) FROM qc_flags WHERE rule = 'model_check'").fetchone()[0]
+        flagged_ids = {
+            r[0] for r in con.execute("SELECT answer_id FROM qc_flags WHERE rule = 'model_check'").fetchall()
+        }
+        flagged = len(flagged_ids)
+        followed = {
+            r[0]
+            for r in con.execute(
+                "SELECT answer_id FROM verifications WHERE success AND NOT self_verification AND answer_id IS NOT NULL"
+            ).fetchall()
+        }
         run_row = con.execute("SELECT model_checkpoint FROM qc_runs ORDER BY run_id DESC LIMIT 1").fetchone()
     checked = {c[0] for c in checks}
     assert kept and {k[0] for k in kept} <= checked, "every approved or reviewed answer has a model check row"
     assert checked == {a for a, t in texts.items() if t.strip()}, "every answer with text, and only those"
     assert all(c[1] == result.finetune_run and 0.0 <= c[2] <= 1.0 for c in checks)
     assert all(c[3] == (c[2] >= MODEL_CHECK_PASS) for c in checks)
-    assert flagged == sum(1 for c in checks if not c[3]) > 0, "the tiny model fails some: the rule is exercised"
+    below = {c[0] for c in checks if not c[3]}
+    assert below, "the tiny model fails some: the rule is exercised"
+    assert 0 < flagged <= len(below)
+    assert not (below - flagged_ids) - followed, "a failure goes unflagged only where verifiers followed the text"
     assert only_model and all(d == ("review",) for d in only_model), "a model failure alone is a review, never a reject"
     assert run_row[0] == result.finetune_run
     n_empty = sum(1 for t in texts.values() if not t.strip())
-    assert f"model check: {len(checks)} answers checked, {flagged} below 0.5 sent to review" in run.output
+    assert (
+        f"model check: {len(checks)} answers checked, {len(below)} below 0.5, {flagged} of them sent to review"
+        in run.output
+    ), run.output
     assert f"{n_empty} could not be run" in run.output, run.output
