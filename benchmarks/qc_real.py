@@ -13,9 +13,10 @@ on ``dev``, report ``test``). The script
 2. makes a HIT batch of ``--real-tasks`` tasks (``make-hits`` defaults: 5 pairs, 3 assignments,
    10% gold) and writes its results CSV in MTurk's format with real people's answers: each
    assignment is one corpus worker (its hashed id kept, so QC sees a person's whole work), each
-   answer one of that worker's texts adapted to the pair by ``corpus.adapt`` (a text whose
-   direction is the task's first relation where the worker wrote one; texts that name no block
-   cannot be adapted and are left out, their number is printed). In ``--off-topic-share``
+   answer one of that worker's texts adapted to the pair by ``corpus.adapt`` (a text that
+   states the task's first relation to the block it ends nearest, ``corpus.relation_of``, where
+   the worker wrote one; a HIT goes to writers with a fresh text for each of its pairs; texts
+   that name no block cannot be adapted and are left out, their number is printed). In ``--off-topic-share``
    of the HITs one assignment is instead a writer who pastes corpus texts unmodified (about
    other scenes: off-topic); in ``--other-pair-share`` of the HITs one other assignment is a
    writer whose answer to one pair (``other_pair``) is their text adapted to the next pair of
@@ -51,7 +52,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from paragon_data.config import CrowdConfig, GenerateConfig, HitsConfig, QCConfig  # noqa: E402
-from paragon_data.corpus import adapt, block_names, corpus_path, read_corpus, worker_half  # noqa: E402
+from paragon_data.corpus import (  # noqa: E402
+    adapt,
+    block_names,
+    corpus_path,
+    read_corpus,
+    relation_of,
+    worker_half,
+)
 from paragon_data.crowd import load_task_scenes, simulate_batch  # noqa: E402
 from paragon_data.generate import run_generation  # noqa: E402
 from paragon_data.hits import build_batch  # noqa: E402
@@ -93,27 +101,36 @@ class Writers:
 
     Only texts that name a block (so that ``adapt`` swaps a name) are used: a text such as "move
     the top block to the bottom of the long row" names nothing an adapter could put on our pair.
-    ``skipped`` counts those left out.
+    ``skipped`` counts those left out. A text's relation is the one it states to the block it
+    ends nearest (``corpus.relation_of``: None when it does not name that block).
     """
 
     def __init__(self, texts, rng: np.random.Generator) -> None:
         self.names = block_names(texts)
         self.by_worker: dict[str, list] = {}
+        self.relation: dict[str, str | None] = {}
         self.skipped = 0
         for t in texts:
             if adapt(t, self.names[t.decoration], "@T", "@R", ["@O"]) == t.text:
                 self.skipped += 1
                 continue
             self.by_worker.setdefault(t.worker, []).append(t)
+            self.relation[t.id] = relation_of(t, self.names[t.decoration])
         self.workers = sorted(self.by_worker)
         self.used: set[str] = set()
         self.rng = rng
 
+    def available(self, n: int) -> list[str]:
+        """The workers with at least ``n`` texts not yet used: a person does not write the same
+        sentence for two pairs, so a HIT goes to writers who can answer every pair afresh."""
+        return [w for w in self.workers if sum(t.id not in self.used for t in self.by_worker[w]) >= n]
+
     def pick(self, worker: str, relation: str | None):
         """One text of ``worker``: unused first, of ``relation`` where the worker wrote one."""
         pool = self.by_worker[worker]
-        for wanted in (lambda t: t.relation == relation and t.id not in self.used, lambda t: t.id not in self.used,
-                       lambda t: t.relation == relation, lambda t: True):  # fmt: skip
+        for wanted in (lambda t: self.relation[t.id] == relation and t.id not in self.used,
+                       lambda t: t.id not in self.used, lambda t: self.relation[t.id] == relation,
+                       lambda t: True):  # fmt: skip
             options = [t for t in pool if wanted(t)]
             if options:
                 text = options[int(self.rng.integers(len(options)))]
@@ -147,12 +164,14 @@ def real_results(
         by_hit.setdefault(row["HITId"], []).append(row)
     groups = {}
     for hit_rows in by_hit.values():
-        chosen = rng.choice(len(writers.workers), size=len(hit_rows), replace=False)
+        n_units = sum(1 for key in json.loads(hit_rows[0][f"Answer.{TASK_ANSWERS}"])[0] if key.startswith("task_id_"))
+        fresh = writers.available(n_units)
+        pool = fresh if len(fresh) >= len(hit_rows) else writers.workers
+        chosen = [pool[int(i)] for i in rng.choice(len(pool), size=len(hit_rows), replace=False)]
         off_slot = int(rng.integers(len(hit_rows))) if rng.random() < off_topic_share else -1
         other_slot = (off_slot + 1 + int(rng.integers(len(hit_rows) - 1))) % len(hit_rows)
         other_slot = other_slot if len(hit_rows) > 1 and rng.random() < other_pair_share else -1
-        for slot, (row, w) in enumerate(zip(hit_rows, chosen)):
-            worker = writers.workers[int(w)]
+        for slot, (row, worker) in enumerate(zip(hit_rows, chosen)):
             off = slot == off_slot
             row["WorkerId"] = (OFF_TOPIC if off else GENUINE) + worker.upper()
             row["RequesterAnnotation"] = "BatchId:1;"

@@ -207,6 +207,19 @@ def adapt(item: CorpusText, names: Sequence[str], target: str, reference: str, o
     return text
 
 
+def relation_of(item: CorpusText, names: Sequence[str]) -> str | None:
+    """The relation ``item``'s text states to the block it ends nearest, as ours, or None.
+
+    The corpus's direction (``item.relation``) is measured from the nearest block in the final
+    state, whatever the text says; a text that places the block against another one ("Move block
+    6 just above and to the left of block 3", where block 9 ends nearest) states nothing about
+    the nearest block, and on a pair of that direction it would look wrong. So the direction
+    counts only when the text names the nearest block (``adapt`` swaps it for the reference).
+    """
+    marker = "\x00reference\x00"
+    return item.relation if marker in adapt(item, names, "\x00target\x00", marker, ["\x00other\x00"]) else None
+
+
 def corpus_path(root: Path) -> Path:
     """Where the development corpus lies for a checkout at ``root`` (``../shared/corpora``)."""
     return Path(root).resolve().parent / "shared" / "corpora" / "bisk-train-instructions.jsonl"

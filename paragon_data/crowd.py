@@ -121,7 +121,19 @@ COMPASS_PHRASES: dict[str, tuple[str, ...]] = {
     "behind-left": ("northwest of",),
     "behind-right": ("northeast of",),
 }
+# How people say "near" on a table: mostly by contact ("so it touches", "against", "flush with":
+# about 18% of real texts use a contact word, under 4% "next to", "beside", "by" or "near").
+# Phrases that read in every frame ("so that it is ...", "..., put the mug").
+TOUCH_PHRASES: tuple[str, ...] = (
+    "against",
+    "up against",
+    "right up against",
+    "flush against",
+    "flush with",
+    "touching",
+)
 IMAGE_WORDS_SHARE = 0.75  # of clauses whose relation has an image-sense phrasing
+TOUCH_SHARE = 0.7  # of "near" clauses
 COMPASS_SHARE = 0.2  # of clauses whose relation has a compass phrasing
 # Multi-step paths: "<verb> the mug two spaces to the left of the bowl", "..., then slide it
 # until it touches the bowl" (real texts: about a fifth).
@@ -466,8 +478,10 @@ def where_phrase(
 
 
 def _relation_phrase(relation: str, rng: np.random.Generator) -> str:
-    """One way of saying ``relation``: image-sense, compass or the plain crowd phrasings."""
+    """One way of saying ``relation``: contact (near), image-sense, compass or the plain crowd phrasings."""
     draw = rng.random()
+    if relation == "near" and draw < TOUCH_SHARE:
+        return _pick(rng, TOUCH_PHRASES)
     if relation in IMAGE_PHRASES and draw < IMAGE_WORDS_SHARE:
         return _pick(rng, IMAGE_PHRASES[relation])
     if relation in COMPASS_PHRASES and draw >= 1.0 - COMPASS_SHARE:

@@ -266,6 +266,9 @@ def _words_table(con: duckdb.DuckDBPyConnection, name: str, rows: list[tuple], c
         con.execute(f"INSERT INTO {name} SELECT {', '.join('unnest(?)' for _ in lists)}", lists)
 
 
+# Peers who must contradict an answer, and outnumber those who agree with it, before it counts
+# against its writer: with one peer, which of the two is wrong is unknown.
+PEER_MAJORITY = 2
 MODEL_CHECK_PASS = 0.5  # success (weight of satisfying particles) from which an answer passes the model check
 
 # Model execution check: (workspace, checkpoint, answers [(answer_id, task_id, text)]) -> {answer_id: success}
@@ -347,7 +350,7 @@ def run_qc(
             con.execute("DROP VIEW IF EXISTS temp.qc_eval")
             scratch.drop(
                 con, "qc_order", "qc_base", "qc_tokens", "qc_tok", "qc_seen", "qc_named", "qc_rel", "qc_dup",
-                "qc_words", "qc_near", "qc_example", "qc_failed", "qc_pre",
+                "qc_words", "qc_near", "qc_example", "qc_failed", "qc_pre", "qc_stated", "qc_peer",
             )  # fmt: skip
     return QCResult(
         run_id=run_id,
@@ -483,6 +486,17 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
     heads = _regex_words([t for kind in KINDS for t in kind_terms(kind)] + list(_LABEL_HEADS))
     numbered = f"\\b(?:{heads})\\s*#?\\s*\\d+(?:[/.]\\d+)?\\b(?:\\s+[a-z]+)?|\\bthe\\s+\\d+\\s+(?:{kinds})\\b"
     named = f"([A-Z][A-Za-z'']*(?:[ -]+[A-Z][A-Za-z'']*)*)\\s+(?:{kinds})\\b"
+    # What a text can tell apart, for duplicates: the target's kind and the relations, and its
+    # colour only where the text names it ("take the jenga block and place it below a lego
+    # brick" fits two pairs whose jenga blocks differ only in colour).
+    names_colour = (
+        "CASE o.colour "
+        + " ".join(
+            f"WHEN '{c.name}' THEN list_has_any(string_split(n.norm, ' '), {_list(colour_terms(c.name))})"
+            for c in PALETTE
+        )
+        + " END"
+    )
     scratch.keep(
         con,
         "qc_base",
@@ -508,7 +522,8 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                                  lambda x: regexp_replace(x, '^(.*?\\d+).*$', '\\1')) AS numbered,
                   regexp_extract_all(n.text, '{named}', 1) AS named,
                   o.kind, o.colour, t.relation_1 AS relation, t.scene_id, t.target_index,
-                  hash(coalesce(o.kind, ''), coalesce(o.colour, ''), coalesce(t.signature, n.task_id)) AS sig_h
+                  hash(coalesce(o.kind, ''), CASE WHEN {names_colour} THEN o.colour END,
+                       coalesce(t.signature, n.task_id)) AS sig_h
            FROM n JOIN qc_order q USING (answer_id)
            LEFT JOIN tasks t USING (task_id)
            LEFT JOIN objects o ON o.scene_id = t.scene_id AND o.obj_index = t.target_index""",
@@ -612,34 +627,39 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
            SELECT aid, min(other) AS sibling_position, arg_min(colour || ' ' || kind, other) AS sibling_target
            FROM hit GROUP BY 1""",
     )
-    # Gold units, judged by meaning: the sides the answer states (one typo allowed in a word of 4+
-    # letters that is no English word: "rigth"; "its left" read from the reference's side; "on
-    # top", "right next to" state no side) against the sides the unit's relation needs.
+    # The sides each answer states, judged by meaning (one typo allowed in a word of 4+ letters
+    # that is no English word: "rigth"; "its left" read from the reference's side; "on top",
+    # "right next to" state no side): gold units are read against their relation, the other
+    # answers against their peers'.
     skip_after = [(w, p) for w, ps in NOT_A_SIDE_AFTER.items() for p in ps]
     skip_before = [(w, n) for w, ns in NOT_A_SIDE_BEFORE.items() for n in ns]
     opposite = "CASE m.atom " + " ".join(f"WHEN '{a}' THEN '{b}'" for a, b in OPPOSITE_ATOMS.items()) + " END"
     scratch.keep(
         con,
-        "qc_rel",
-        f"""WITH gold_tokens AS (
-               SELECT k.aid, k.token, k.i FROM qc_tokens k JOIN qc_base b USING (aid) WHERE b.gold
-           ), rel_match AS (
+        "qc_stated",
+        f"""WITH rel_match AS (
                SELECT DISTINCT t.token, w.atom
-               FROM (SELECT DISTINCT token FROM gold_tokens) t JOIN qc_rel_words w
+               FROM (SELECT DISTINCT token FROM qc_tokens) t JOIN qc_rel_words w
                  ON t.token = w.word OR (length(w.word) >= 4 AND length(t.token) >= 4
                                          AND t.token NOT IN (SELECT word FROM qc_dict)
                                          AND damerau_levenshtein(t.token, w.word) <= 1)
-           ), stated AS (
-               SELECT DISTINCT g.aid,
-                      CASE WHEN list_contains({_list(list(INVERTING_WORDS))}, p.token)
-                           THEN coalesce({opposite}, m.atom) ELSE m.atom END AS atom
-               FROM gold_tokens g JOIN rel_match m USING (token)
-               LEFT JOIN gold_tokens p ON p.aid = g.aid AND p.i = g.i - 1
-               LEFT JOIN gold_tokens x ON x.aid = g.aid AND x.i = g.i + 1
-               WHERE NOT list_contains({_list([f"{w} {p}" for w, p in skip_after])},
-                                       g.token || ' ' || coalesce(p.token, ''))
-                 AND NOT list_contains({_list([f"{w} {n}" for w, n in skip_before])},
-                                       g.token || ' ' || coalesce(x.token, ''))
+           )
+           SELECT DISTINCT m.aid,
+                  CASE WHEN list_contains({_list(list(INVERTING_WORDS))}, p.token)
+                       THEN coalesce({opposite}, m.atom) ELSE m.atom END AS atom
+           FROM (SELECT k.aid, k.i, k.token, r.atom FROM qc_tokens k JOIN rel_match r USING (token)) m
+           LEFT JOIN qc_tokens p ON p.aid = m.aid AND p.i = m.i - 1
+           LEFT JOIN qc_tokens x ON x.aid = m.aid AND x.i = m.i + 1
+           WHERE NOT list_contains({_list([f"{w} {p}" for w, p in skip_after])},
+                                   m.token || ' ' || coalesce(p.token, ''))
+             AND NOT list_contains({_list([f"{w} {n}" for w, n in skip_before])},
+                                   m.token || ' ' || coalesce(x.token, ''))""",
+    )
+    scratch.keep(
+        con,
+        "qc_rel",
+        f"""WITH stated AS (
+               SELECT * FROM qc_stated WHERE aid IN (SELECT aid FROM qc_base WHERE gold)
            ), need AS (
                SELECT b.aid, n.atom, {opposite.replace("m.atom", "n.atom")} AS opposite
                FROM qc_base b JOIN qc_rel_need n USING (relation) WHERE b.gold
@@ -653,6 +673,47 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
            LEFT JOIN stated o ON o.aid = n.aid AND o.atom = n.opposite
            LEFT JOIN (SELECT DISTINCT aid FROM stated) a ON a.aid = n.aid
            GROUP BY 1""",
+    )
+    # Peers: each answer to a task of one relation to one reference that is no gold unit, against
+    # the answers other workers gave the same task. Two answers disagree when one states a side
+    # whose opposite the other states and they share no side ("left of" against "east of"), or
+    # when both name other objects of the scene (by kind) and none in common. On tasks of several
+    # clauses honest answers may each describe another clause, so those are not compared.
+    sides = _list(list(OPPOSITE_ATOMS))
+    scratch.keep(
+        con,
+        "qc_peer",
+        f"""WITH a AS (
+               SELECT b.aid, b.task_h, b.worker_h, b.scene_id, b.target_index
+               FROM qc_base b JOIN tasks t USING (task_id)
+               WHERE NOT b.gold AND NOT b.blank AND b.worker_h IS NOT NULL
+                 AND t.n_relations = 1 AND b.relation <> 'between'
+           ), peered AS (
+               SELECT * FROM a WHERE task_h IN (SELECT task_h FROM a GROUP BY 1 HAVING count(DISTINCT worker_h) > 1)
+           ), said AS (
+               SELECT m.aid, list(m.atom) AS sides, list({opposite}) AS opposed
+               FROM qc_stated m WHERE list_contains({sides}, m.atom) AND m.aid IN (SELECT aid FROM peered)
+               GROUP BY 1
+           ), refs AS (
+               SELECT k.aid, list(DISTINCT o.obj_index) AS refs
+               FROM peered p JOIN qc_tokens k USING (aid)
+               JOIN objects o ON o.scene_id = p.scene_id AND o.obj_index <> p.target_index
+               JOIN qc_terms t ON t.kind = o.kind AND t.colour = o.colour AND NOT t.colour_word AND t.term = k.token
+               GROUP BY 1
+           ), r AS (
+               SELECT p.aid, p.task_h, p.worker_h, s.sides, s.opposed, f.refs
+               FROM peered p LEFT JOIN said s USING (aid) LEFT JOIN refs f USING (aid)
+           ), c AS (
+               SELECT x.aid,
+                      coalesce({_shared("x.sides", "y.opposed")} > 0 AND {_shared("x.sides", "y.sides")} = 0, false)
+                      OR coalesce({_shared("x.refs", "y.refs")} = 0, false) AS conflict,
+                      (x.sides IS NOT NULL AND y.sides IS NOT NULL) OR (x.refs IS NOT NULL AND y.refs IS NOT NULL)
+                          AS compared
+               FROM r x JOIN r y ON x.task_h = y.task_h AND x.worker_h <> y.worker_h
+           )
+           SELECT aid, count(*) FILTER (WHERE compared AND NOT conflict) AS peers_agree,
+                  count(*) FILTER (WHERE conflict) AS peers_conflict
+           FROM c GROUP BY 1""",
     )
     # Duplicates: an earlier answer with the same text by the same worker for a task it cannot
     # also describe (another target or relations), or by another worker (any task).
@@ -726,12 +787,14 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                    coalesce(r.relation_ok, false) AS relation_ok, coalesce(r.opposed, []) AS opposed,
                    coalesce(d.dup_own_other_task, false) AS dup_own_other_task,
                    coalesce(d.dup_other_worker, false) AS dup_other_worker,
-                   x.near_of, x.near_score, e.example_score, m.sem_own, m.sem_other, m.sem_position
+                   x.near_of, x.near_score, e.example_score, m.sem_own, m.sem_other, m.sem_position,
+                   coalesce(p.peers_agree, 0) AS peers_agree, coalesce(p.peers_conflict, 0) AS peers_conflict
             FROM qc_base b LEFT JOIN qc_tok t USING (aid) LEFT JOIN qc_seen u USING (aid)
             LEFT JOIN qc_named n USING (aid) LEFT JOIN qc_scene s USING (aid) LEFT JOIN qc_label l USING (aid)
             LEFT JOIN qc_sibling g USING (aid)
             LEFT JOIN qc_rel r USING (aid) LEFT JOIN qc_dup d USING (aid) LEFT JOIN qc_near x USING (aid)
             LEFT JOIN qc_example e USING (aid) LEFT JOIN qc_semantic m USING (answer_id)
+            LEFT JOIN qc_peer p USING (aid)
         )
         SELECT b.*,
                no_text AS f_empty,
@@ -822,10 +885,13 @@ def _failures(con: duckdb.DuckDBPyConnection, config: QCConfig, rules: dict[str,
         con,
         "qc_failed",
         f"""SELECT *, gold AND NOT rejected AND names_target AND relation_ok AS gold_passed,
-                   gold AND (rejected OR f_failed_gold) AS gold_missed
+                   gold AND (rejected OR f_failed_gold) AS gold_missed,
+                   peers_agree > peers_conflict AS peer_agreed,
+                   peers_conflict >= {PEER_MAJORITY} AND peers_conflict > peers_agree AS peer_disagreed
             FROM (SELECT *, list_contains(list_transform(failures, lambda f: f.action), 'reject') AS rejected
             FROM (SELECT aid, answer_id, assignment_id, position, worker_id, source, seconds, gold, f_empty,
-                         f_failed_gold, names_target, relation_ok, {failures} AS failures
+                         f_failed_gold, names_target, relation_ok, peers_agree, peers_conflict,
+                         {failures} AS failures
                   FROM (SELECT e.*, {model} AS model_success FROM qc_eval e
                         {"LEFT JOIN qc_model_scores m USING (answer_id)" if with_model else ""})))""",
     )
@@ -861,12 +927,18 @@ def beta_below(threshold: float, successes: int, failures: int) -> float:
 
 
 def _worker_evidence(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
-    """``qc_worker_evidence``: per worker, the posterior probability that their gold accuracy is
-    under ``worker_min_gold_agreement`` (gold units passed against missed; unread units count for
-    neither) and that their share of reject-level answers is over ``worker_max_failure_rate``.
-    One row per worker, computed in Python: workers are few beside answers."""
+    """``qc_worker_evidence``: per worker, the posterior probability that their accuracy is under
+    ``worker_min_gold_agreement`` and that their share of reject-level answers is over
+    ``worker_max_failure_rate``.
+
+    Accuracy is read from the gold units (passed against missed; unread units count for neither)
+    and from agreement with peers (answers that most of the other workers on the same task agree
+    with against those that ``PEER_MAJORITY`` or more of them contradict, ``qc_peer``): one
+    beta-binomial posterior over both. One row per worker, computed in Python: workers are few
+    beside answers."""
     rows = con.execute(
         """SELECT worker_id, count(*) FILTER (WHERE gold_passed), count(*) FILTER (WHERE gold_missed),
+                  count(*) FILTER (WHERE peer_agreed), count(*) FILTER (WHERE peer_disagreed),
                   count(*) FILTER (WHERE NOT rejected), count(*) FILTER (WHERE rejected)
            FROM qc_failed WHERE worker_id IS NOT NULL GROUP BY 1"""
     ).fetchall()
@@ -878,12 +950,15 @@ def _worker_evidence(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                 worker,
                 passed,
                 missed,
-                beta_below(config.worker_min_gold_agreement, passed, missed),
+                agreed,
+                disagreed,
+                beta_below(config.worker_min_gold_agreement, passed + agreed, missed + disagreed),
                 1.0 - beta_below(config.worker_max_failure_rate, failed, ok),
             )
-            for worker, passed, missed, ok, failed in rows
+            for worker, passed, missed, agreed, disagreed, ok, failed in rows
         ],
-        "worker_id VARCHAR, gold_passed INTEGER, gold_missed INTEGER, p_inaccurate DOUBLE, p_failing DOUBLE",
+        "worker_id VARCHAR, gold_passed INTEGER, gold_missed INTEGER, peers_agreed INTEGER, peers_disagreed INTEGER, "
+        "p_inaccurate DOUBLE, p_failing DOUBLE",
     )
 
 
@@ -913,8 +988,12 @@ def _workers(con: duckdb.DuckDBPyConnection, config: QCConfig, run_id: int) -> N
                      THEN 'failure rate: ' || n_failed || ' of ' || n_answers || ' answers rejected, P(rate > '
                           || CAST(round(100 * {config.worker_max_failure_rate}) AS INTEGER) || '%) = '
                           || round(p_failing, 3) END,
-                CASE WHEN gold_passed + gold_missed >= {config.worker_min_gold} AND p_inaccurate > {confidence}
+                CASE WHEN gold_passed + gold_missed >= {config.worker_min_gold} AND gold_missed > 0
+                          AND p_inaccurate > {confidence}
                      THEN 'gold: ' || gold_passed || ' of ' || (gold_passed + gold_missed) || ' units passed, '
+                          || CASE WHEN peers_agreed + peers_disagreed > 0
+                                  THEN 'peers: ' || peers_disagreed || ' of ' || (peers_agreed + peers_disagreed)
+                                       || ' pairs contradicted by the other workers, ' ELSE '' END
                           || 'P(accuracy < ' || CAST(round(100 * {config.worker_min_gold_agreement}) AS INTEGER)
                           || '%) = ' || round(p_inaccurate, 3) END,
                 CASE WHEN n_answers >= {config.worker_min_answers}

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from paragon_data.corpus import DIRECTIONS, adapt, block_names, corpus_path, read_corpus, worker_half
+from paragon_data.corpus import DIRECTIONS, adapt, block_names, corpus_path, read_corpus, relation_of, worker_half
 from paragon_data.lexicon import dictionary_words
 from paragon_data.relations import RELATIONS
 
@@ -61,3 +61,17 @@ def test_halves_are_worker_disjoint(corpus) -> None:
     halves = {t.worker: worker_half(t.worker) for t in corpus}
     assert set(halves.values()) == {"dev", "test"}
     assert 0.3 < sum(h == "dev" for h in halves.values()) / len(halves) < 0.7
+
+
+@needs_corpus
+def test_a_direction_counts_only_where_the_text_names_the_nearest_block(corpus) -> None:
+    """A text such as "Move block 2 above block 3" states a relation to block 3: the corpus's direction is from
+    the block the moved one ends nearest, which is block 3 only in some of these texts."""
+    names = block_names(corpus)
+    pattern = re.compile(r"^(?:move|place) block (\d+) (?:directly |just )?(?:above|below) block (\d+)\.?$", re.I)
+    said = [(t, m) for t in corpus if t.relation and (m := pattern.match(t.text))]
+    to_nearest = [t for t, m in said if m.group(2) == t.nearest]
+    to_another = [t for t, m in said if m.group(2) not in (t.nearest, t.moved)]
+    assert len(to_nearest) >= 10 and len(to_another) >= 3, (len(to_nearest), len(to_another))
+    assert all(relation_of(t, names[t.decoration]) == t.relation for t in to_nearest)
+    assert all(relation_of(t, names[t.decoration]) is None for t in to_another)

@@ -21,6 +21,7 @@ from paragon_data import mturk_format as mt
 from paragon_data.catalog import kind_synonyms
 from paragon_data.cli import app
 from paragon_data.config import ConfigError, CrowdConfig, HitsConfig
+from paragon_data.relations import RELATION_WORDS
 from paragon_data.workspace import Workspace, open_workspace
 
 runner = CliRunner()
@@ -210,6 +211,25 @@ def test_good_workers_write_like_real_crowds(ws: Workspace) -> None:
     assert share(re.search(r"\b(above|below|beneath|under|upper|lower|top|bottom)\b", t) for t in texts) >= 0.2
     assert share(re.search(r"\b(west|east|north|south|southwest|northeast)\b", t) for t in texts) >= 0.05
     assert share(re.search(r"\b(then|spaces?)\b", t) for t in texts) >= 0.1
+
+
+def test_good_workers_say_near_mostly_by_contact(ws: Workspace) -> None:
+    """Real people say an object goes next to another mostly by contact ("so it touches",
+    "against", "flush with": about 18% of the corpus's texts) and seldom with "next to",
+    "beside", "near" or "by" (under 4%)."""
+    with ws.connect(read_only=True) as con:
+        task_ids = [r[0] for r in con.execute("SELECT task_id FROM tasks ORDER BY task_id").fetchall()]
+    scenes = C.load_task_scenes(ws, task_ids)
+    near = [(s, c) for s in scenes.values() for c in s.program.clauses if c.relation == "near"]
+    assert near
+    persona = C.make_personas(CrowdConfig(workers=1, bad_fraction=0.0, seed=3))[0]
+    said = [C.where_phrase(s.objects, c, persona, np.random.default_rng([3, i]), vague=False)
+            for i, (s, c) in enumerate(near * (300 // len(near) + 1))][:300]  # fmt: skip
+    share = lambda pattern: sum(bool(re.search(pattern, t)) for t in said) / len(said)  # noqa: E731
+    assert share(r"\b(against|touching|touches|flush)\b") >= 0.5
+    assert share(r"\b(next|beside|near|close|by)\b") <= 0.4
+    # and QC reads every one of them as "near"
+    assert all(any("near" in RELATION_WORDS.get(w, ()) for w in re.findall(r"[a-z]+", t)) for t in said)
 
 
 def test_bad_workers_behave_badly(results, workers, batch_dir: Path) -> None:

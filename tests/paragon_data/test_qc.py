@@ -18,9 +18,11 @@ from paragon_data.ingest.load import ingest_file
 from paragon_data.qc import ENGLISH_WORDS, beta_below, run_qc, target_terms, write_decisions
 from tests.paragon_data.ingest.helpers import (
     EXAMPLE_TEXT,
+    TASKS,
     Assignment,
     good_assignments,
     results_csv,
+    scene_id,
     seed_workspace,
     write,
 )
@@ -182,6 +184,42 @@ def test_one_missed_gold_unit_among_correct_ones_flags_no_worker(make_workspace,
     assert all(answers[f"{a.assignment_id}-{k}"] == "approve" for a in honest[1:] for k in (1, 2, 3))
     # four gold units said with the wrong side (the unread one counts for neither): strong evidence
     assert workers["W2"][0] and "gold: 0 of 4 units passed, P(accuracy < 50%) = 0.969" in workers["W2"][1]
+
+
+CONTRARY = {"left": "to the right of", "right": "to the left of", "front": "behind", "behind": "in front of"}
+
+
+@pytest.mark.parametrize("misses_gold", [True, False])
+def test_a_worker_contradicted_by_peers_is_flagged_only_with_a_missed_gold_unit(
+    make_workspace, tmp_path, misses_gold
+) -> None:
+    ws = make_workspace()
+    seed_workspace(ws, gold=(0,))  # task 0: red mug left of the blue bowl
+    honest = good_assignments(workers=("W1", "W2"))
+    gold = "Put the red mug to the right of the blue bowl." if misses_gold else "Put the red mug west of the bowl."
+    answers = []
+    for i in range(12):
+        _, kind, colour, relation, ref_kind, ref_colour, _ = TASKS[i % len(TASKS)]
+        side = CONTRARY.get(relation, "next to")
+        answers.append((i, gold if i == 0 else f"Move the {colour} {kind} {side} the {ref_colour} {ref_kind}.", 30.0))
+    contrary = [Assignment(f"C{h}", "W3", h, answers[3 * (h - 1) : 3 * h], submit=datetime(2026, 3, 1, 13, 0, h))
+                for h in range(1, 5)]  # fmt: skip
+    load(ws, tmp_path, honest + contrary)
+    run_qc(ws, QCConfig())
+    with ws.connect(read_only=True) as con:
+        workers = {
+            r[0]: r[1:] for r in con.execute("SELECT worker_id, flagged, flag_reasons FROM qc_workers").fetchall()
+        }
+    # both other workers contradict the side of its seven pairs with one, and agree with the
+    # reference of its two "near" pairs ("between" pairs are not compared): 7 of 9
+    if misses_gold:
+        assert workers["W3"] == (
+            True, "gold: 0 of 1 units passed, peers: 7 of 9 pairs contradicted by the other workers, "
+            "P(accuracy < 50%) = 0.967"
+        )  # fmt: skip
+    else:  # disagreeing with peers is no proof on its own: they may be the ones who are wrong
+        assert workers["W3"] == (False, "")
+    assert workers["W1"] == workers["W2"] == (False, "")
 
 
 def test_gold_units_worded_as_people_word_them_pass(make_workspace, tmp_path) -> None:
@@ -429,3 +467,27 @@ def test_real_texts_pass_every_rule_and_unmodified_ones_are_off_topic(make_works
     assert {d[0] for a, d in decisions_of(ws).items() if a.startswith("R")} == {"approve"}
     assert "off_topic" in flags["X1-1"] and "off_topic" in flags["X2-1"]
     assert decisions_of(ws)["X1"][0] == decisions_of(ws)["X2"][0] == "reject"
+
+
+@needs_corpus
+def test_one_persons_sentence_for_two_pairs_that_differ_in_a_colour_it_does_not_name_is_no_copy(
+    make_workspace, tmp_path, corpus
+) -> None:
+    ws = make_workspace()
+    seed_workspace(ws, gold=())
+    with ws.connect() as con:  # task 6 is task 0 (mug left of the bowl) with a green mug
+        con.execute("UPDATE objects SET colour = 'green' WHERE scene_id = ? AND obj_index = 0", [scene_id(6)])
+    # "Move block 13 to the left of block 12": a sentence one person may write for two moves
+    said = r"^(?:move|place) block \d+ to the left of block \d+\.?$"
+    plain, _ = real_text(corpus, "left", said, "the mug", "the bowl")
+    red, _ = real_text(corpus, "left", said, "the red mug", "the bowl")
+    t0 = datetime(2026, 3, 1, 12, 0, 0)
+    load(ws, tmp_path, [
+        Assignment("P1", "W1", 1, [(0, plain, 30.0)], submit=t0),
+        Assignment("P2", "W1", 3, [(6, plain, 30.0)], submit=t0 + timedelta(minutes=1)),
+        Assignment("Q1", "W2", 1, [(0, red, 30.0)], submit=t0),
+        Assignment("Q2", "W2", 3, [(6, red, 30.0)], submit=t0 + timedelta(minutes=1)),  # names the other colour
+    ])  # fmt: skip
+    run_qc(ws, QCConfig())
+    flags = flags_of(ws)
+    assert "duplicate" not in flags.get("P2-1", {}) and "same worker" in flags["Q2-1"]["duplicate"]
