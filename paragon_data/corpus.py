@@ -47,6 +47,9 @@ _UNITS = (
     r"squares?|steps?|times?|cubes?\s+(?:width|length)s?|widths?|lengths?|block-widths?|%|percent|and\s+a\s+half"
 )
 _ALIASES = {"coke": "coca cola"}
+# "block 111" on a board of blocks 1-20: a number after "block" that names no block, unless a
+# unit follows it ("block 2 spaces").
+_UNKNOWN_NUMBER = rf"(?:the\s+)?\b{_HEAD}\s+(?:(?:number|no\.?|#)\s*)?(?<![\w.])\d+(?![\w%]|\.\d)(?!\s*(?:{_UNITS})\b)"
 _NUMBER_WORDS = (
     "zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine", "ten", "eleven", "twelve",
     "thirteen", "fourteen", "fifteen", "sixteen", "seventeen", "eighteen", "nineteen", "twenty",
@@ -188,12 +191,15 @@ def adapt(item: CorpusText, names: Sequence[str], target: str, reference: str, o
     patterns = [
         (n, re.compile(_name_regex(n, item.decoration, bare=n in given), re.IGNORECASE)) for n in dict.fromkeys(order)
     ]
+    if item.decoration == "digit":  # a mistyped number is still a block ("above block 111"): another object
+        patterns.append((None, re.compile(_UNKNOWN_NUMBER, re.IGNORECASE)))
     spans: list[tuple[int, int, str]] = []
     taken = [False] * len(source)
-    for name, pattern in patterns:
+    for key, pattern in patterns:
         for match in pattern.finditer(source):
             if any(taken[match.start() : match.end()]):
                 continue
+            name = key if key is not None else match.group(0).lower()
             if name not in given:
                 given[name] = spare[len(given) % len(spare)]
             phrase = given[name] + ("'s" if match.group(0).lower().endswith("'s") else "")

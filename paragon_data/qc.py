@@ -90,6 +90,8 @@ from paragon_data.config import QCConfig, as_dict
 from paragon_data.instructions import plural
 from paragon_data.lexicon import common_words, dictionary_words
 from paragon_data.relations import (
+    COPULA_WINDOW,
+    COPULAS,
     INVERTING_WORDS,
     NOT_A_SIDE_AFTER,
     NOT_A_SIDE_BEFORE,
@@ -643,17 +645,29 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                  ON t.token = w.word OR (length(w.word) >= 4 AND length(t.token) >= 4
                                          AND t.token NOT IN (SELECT word FROM qc_dict)
                                          AND damerau_levenshtein(t.token, w.word) <= 1)
+           ), m AS (
+               SELECT k.aid, k.i, k.token, r.atom, p.token AS prev, x.token AS next, y.token AS next2
+               FROM qc_tokens k JOIN rel_match r USING (token)
+               LEFT JOIN qc_tokens p ON p.aid = k.aid AND p.i = k.i - 1
+               LEFT JOIN qc_tokens x ON x.aid = k.aid AND x.i = k.i + 1
+               LEFT JOIN qc_tokens y ON y.aid = k.aid AND y.i = k.i + 2
+           ), of_it AS (
+               SELECT aid, i FROM m WHERE next = 'it' OR (next = 'of' AND next2 = 'it')
+           ), copula AS (
+               SELECT c.aid, c.i FROM qc_tokens c LEFT JOIN qc_tokens b ON b.aid = c.aid AND b.i = c.i - 1
+               WHERE c.aid IN (SELECT aid FROM of_it) AND list_contains({_list(list(COPULAS))}, c.token)
+                 AND coalesce(b.token, '') <> 'it'
+           ), said_of_it AS (
+               SELECT DISTINCT o.aid, o.i FROM of_it o JOIN copula c
+                 ON c.aid = o.aid AND c.i BETWEEN o.i - {COPULA_WINDOW} AND o.i - 1
            )
            SELECT DISTINCT m.aid,
-                  CASE WHEN list_contains({_list(list(INVERTING_WORDS))}, p.token)
+                  CASE WHEN list_contains({_list(list(INVERTING_WORDS))}, m.prev) OR s.aid IS NOT NULL
                        THEN coalesce({opposite}, m.atom) ELSE m.atom END AS atom
-           FROM (SELECT k.aid, k.i, k.token, r.atom FROM qc_tokens k JOIN rel_match r USING (token)) m
-           LEFT JOIN qc_tokens p ON p.aid = m.aid AND p.i = m.i - 1
-           LEFT JOIN qc_tokens x ON x.aid = m.aid AND x.i = m.i + 1
-           WHERE NOT list_contains({_list([f"{w} {p}" for w, p in skip_after])},
-                                   m.token || ' ' || coalesce(p.token, ''))
+           FROM m LEFT JOIN said_of_it s ON s.aid = m.aid AND s.i = m.i
+           WHERE NOT list_contains({_list([f"{w} {p}" for w, p in skip_after])}, m.token || ' ' || coalesce(m.prev, ''))
              AND NOT list_contains({_list([f"{w} {n}" for w, n in skip_before])},
-                                   m.token || ' ' || coalesce(x.token, ''))""",
+                                   m.token || ' ' || coalesce(m.next, ''))""",
     )
     scratch.keep(
         con,

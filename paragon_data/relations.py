@@ -310,6 +310,13 @@ NOT_A_SIDE_BEFORE: dict[str, tuple[str, ...]] = {
     ),
 }  # fmt: skip
 INVERTING_WORDS: tuple[str, ...] = ("its", "itself")
+#: A side said of "it" with another object as the subject ("so that the bowl is directly above
+#: it", "where the block is to the left of it") is the reference's side of the moved object: read
+#: inverted. The subject is told by a copula up to ``COPULA_WINDOW`` words before the side word,
+#: itself not after "it" ("so that it is one row above the bowl and to the right of it" keeps
+#: "right": there "it" is the bowl).
+COPULAS: tuple[str, ...] = ("is", "are", "sits", "lies")
+COPULA_WINDOW = 4
 
 #: Superlatives and ordinals people use to pick an object ("the closest mug", "the second block").
 ORDINAL_WORDS: tuple[str, ...] = (

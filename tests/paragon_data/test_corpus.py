@@ -75,3 +75,17 @@ def test_a_direction_counts_only_where_the_text_names_the_nearest_block(corpus) 
     assert len(to_nearest) >= 10 and len(to_another) >= 3, (len(to_nearest), len(to_another))
     assert all(relation_of(t, names[t.decoration]) == t.relation for t in to_nearest)
     assert all(relation_of(t, names[t.decoration]) is None for t in to_another)
+
+
+@needs_corpus
+def test_a_mistyped_block_number_becomes_another_object(corpus) -> None:
+    """Boards hold blocks 1 to 20: "just above block 111" is a typo, still a block the person
+    names, so the adapter puts another object of the scene there (QC would otherwise see an
+    object our scene cannot have, and reject the person's honest text as off-topic)."""
+    names = block_names(corpus)
+    item = next(t for t in corpus if t.decoration == "digit" and re.search(r"\bblock \d{3,}\b", t.text))
+    adapted = adapt(item, names["digit"], "the red mug", "the blue bowl", ["the green block"])
+    assert not re.search(r"\d{3,}", adapted) and "the green block" in adapted, adapted
+    # a distance after "block" is no name: "2 block widths" stays as written
+    spaced = next(t for t in corpus if t.decoration == "digit" and re.search(r"\b\d+ block widths?\b", t.text))
+    assert re.search(r"\b\d+ block widths?\b", adapt(spaced, names["digit"], "the red mug", "the blue bowl", []))

@@ -442,6 +442,7 @@ def test_real_texts_pass_every_rule_and_unmodified_ones_are_off_topic(make_works
     after, _ = real_text(corpus, None, r"\bafter\b", "the green block", "the silver can", "the red mug")  # order
     ordinal, _ = real_text(corpus, "left", r"\bsecond open space\b", *mug)
     formulaic, _ = real_text(corpus, "left", r"^move the \w+ block to the left of the \w+ block\.?$", *mug)
+    mistyped, _ = real_text(corpus, None, r"\bblock \d{3,}\b", *mug)  # "just above block 111": a typo
     _, unmodified = real_text(corpus, "left", r"^place block \d+ west of block \d+\.$", *mug)
     _, unmodified_logo = real_text(corpus, "left", r"^move the \w+ block to the left of the \w+ block\.?$", *mug)
     t0 = datetime(2026, 3, 1, 12, 0, 0)
@@ -455,6 +456,7 @@ def test_real_texts_pass_every_rule_and_unmodified_ones_are_off_topic(make_works
         # the same formulaic sentence from two people
         Assignment("R7", "P7", 1, [(0, formulaic, 30.0)], submit=t0 + timedelta(minutes=1)),
         Assignment("R8", "P8", 1, [(0, formulaic, 30.0)], submit=t0 + timedelta(minutes=2)),
+        Assignment("R9", "P10", 3, [(6, mistyped, 30.0)], submit=t0),
         # real text about another scene, pasted unmodified
         Assignment("X1", "P9", 1, [(0, unmodified, 30.0)], submit=t0),
         Assignment("X2", "P9", 2, [(4, unmodified_logo, 30.0)], submit=t0),
@@ -462,7 +464,7 @@ def test_real_texts_pass_every_rule_and_unmodified_ones_are_off_topic(make_works
     load(ws, tmp_path, rows)
     run_qc(ws, QCConfig())
     flags = flags_of(ws)
-    genuine = [f"R{i}-1" for i in range(1, 9)]
+    genuine = [f"R{i}-1" for i in range(1, 10)]
     assert {a: flags.get(a, {}) for a in genuine} == {a: {} for a in genuine}
     assert {d[0] for a, d in decisions_of(ws).items() if a.startswith("R")} == {"approve"}
     assert "off_topic" in flags["X1-1"] and "off_topic" in flags["X2-1"]
@@ -491,3 +493,26 @@ def test_one_persons_sentence_for_two_pairs_that_differ_in_a_colour_it_does_not_
     run_qc(ws, QCConfig())
     flags = flags_of(ws)
     assert "duplicate" not in flags.get("P2-1", {}) and "same worker" in flags["Q2-1"]["duplicate"]
+
+
+@needs_corpus
+def test_a_side_said_of_it_is_the_references_side(make_workspace, tmp_path, corpus) -> None:
+    ws = make_workspace()
+    seed_workspace(ws, gold=(2, 3, 4))  # green block behind the can; teddy bear in front of the box; ball right
+    bear, block = ("the brown teddy bear", "the orange box"), ("the green block", "the silver can")
+    # "Move block 2 so that block 1 is immediately above it": block 2 goes below (in front of) block 1
+    said = r"^move block \d+ so that block \d+ is (?:immediately |directly )?above it\.?$"
+    below_it, _ = real_text(corpus, "front", said, *bear)
+    wrong, _ = real_text(corpus, "front", said, *block)
+    # "... so that it is one row above the Coca-cola cube and one row to the right of it": "it" is the cube
+    right_of_it, _ = real_text(corpus, "behind-right", r"so that it is one row above .* to the right of it\.?$",
+                               "the purple ball", "the black cup")  # fmt: skip
+    load(ws, tmp_path, [
+        Assignment("I1", "W1", 2, [(3, below_it, 30.0)]),
+        Assignment("I2", "W2", 1, [(2, wrong, 30.0)]),
+        Assignment("I3", "W3", 2, [(4, right_of_it, 30.0)]),
+    ])  # fmt: skip
+    run_qc(ws, QCConfig())
+    flags = flags_of(ws)
+    assert "I1-1" not in flags and "I3-1" not in flags, flags
+    assert flags["I2-1"]["failed_gold"] == "failed gold unit: says front, the unit is behind"
