@@ -7,7 +7,7 @@ over the workspace (no Python loop over answers), then
    or ``review``) and a reason a person can read;
 2. **worker statistics** (``qc_workers``): answers, failure rate (share of answers failing a
    reject rule), median seconds per pair, gold agreement; a worker is *flagged* for a high failure
-   rate, low gold agreement or implausibly fast work, and every answer of a flagged worker goes
+   rate, low accuracy (gold and peers) or implausibly fast work, and every answer of a flagged worker goes
    to review at least;
 3. **decisions** per answer (``qc_answer_decisions``) and per assignment (``qc_decisions``): an
    answer is rejected by any reject-level failure, sent to review by a review-level one or a
@@ -64,10 +64,14 @@ Rules (``paragon_data.config.QC_RULES``; thresholds in ``QCConfig``):
                     the vocabulary cannot read it, so a person should
 
 Workers are judged by evidence (``_worker_evidence``): a beta-binomial posterior (uniform prior)
-of each worker's gold accuracy (units passed against units failed; unread units count for
-neither) and of their share of reject-level answers; a worker is flagged only when the posterior
-probability of being below ``worker_min_gold_agreement`` (or above ``worker_max_failure_rate``)
-exceeds ``worker_confidence``, and the reason states the counts and the probability.
+of each worker's accuracy, from their gold units (passed against failed; unread units count for
+neither) and their agreement with peers (answers to one-reference tasks that the other workers
+on the task agree with, against those that ``PEER_MAJORITY`` or more of them contradict, by the
+side stated and the objects named: ``qc_peer``), and of their share of reject-level answers; a
+worker is flagged only when the posterior probability of being below
+``worker_min_gold_agreement`` (with a gold unit missed: peers never flag alone) or above
+``worker_max_failure_rate`` exceeds ``worker_confidence``, and the reason states the counts and
+the probability.
 
 "Earlier" is by SubmitTime, then answer id: the first writer of a text is never the copier.
 """
@@ -646,25 +650,18 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                                          AND t.token NOT IN (SELECT word FROM qc_dict)
                                          AND damerau_levenshtein(t.token, w.word) <= 1)
            ), m AS (
-               SELECT k.aid, k.i, k.token, r.atom, p.token AS prev, x.token AS next, y.token AS next2
-               FROM qc_tokens k JOIN rel_match r USING (token)
-               LEFT JOIN qc_tokens p ON p.aid = k.aid AND p.i = k.i - 1
-               LEFT JOIN qc_tokens x ON x.aid = k.aid AND x.i = k.i + 1
-               LEFT JOIN qc_tokens y ON y.aid = k.aid AND y.i = k.i + 2
-           ), of_it AS (
-               SELECT aid, i FROM m WHERE next = 'it' OR (next = 'of' AND next2 = 'it')
-           ), copula AS (
-               SELECT c.aid, c.i FROM qc_tokens c LEFT JOIN qc_tokens b ON b.aid = c.aid AND b.i = c.i - 1
-               WHERE c.aid IN (SELECT aid FROM of_it) AND list_contains({_list(list(COPULAS))}, c.token)
-                 AND coalesce(b.token, '') <> 'it'
-           ), said_of_it AS (
-               SELECT DISTINCT o.aid, o.i FROM of_it o JOIN copula c
-                 ON c.aid = o.aid AND c.i BETWEEN o.i - {COPULA_WINDOW} AND o.i - 1
+               -- the words around each side word, read from the answer's word list (no self-join)
+               SELECT k.aid, k.i, k.token, r.atom, b.tokens[k.i - 1] AS prev, b.tokens[k.i + 1] AS next,
+                      (b.tokens[k.i + 1] = 'it' OR (b.tokens[k.i + 1] = 'of' AND b.tokens[k.i + 2] = 'it'))
+                      AND len(list_filter(range(greatest(1, k.i - {COPULA_WINDOW}), k.i),
+                                          lambda j: list_contains({_list(list(COPULAS))}, b.tokens[j])
+                                                    AND coalesce(b.tokens[j - 1], '') <> 'it')) > 0 AS of_it
+               FROM qc_tokens k JOIN rel_match r USING (token) JOIN qc_base b USING (aid)
            )
            SELECT DISTINCT m.aid,
-                  CASE WHEN list_contains({_list(list(INVERTING_WORDS))}, m.prev) OR s.aid IS NOT NULL
+                  CASE WHEN list_contains({_list(list(INVERTING_WORDS))}, m.prev) OR m.of_it
                        THEN coalesce({opposite}, m.atom) ELSE m.atom END AS atom
-           FROM m LEFT JOIN said_of_it s ON s.aid = m.aid AND s.i = m.i
+           FROM m
            WHERE NOT list_contains({_list([f"{w} {p}" for w, p in skip_after])}, m.token || ' ' || coalesce(m.prev, ''))
              AND NOT list_contains({_list([f"{w} {n}" for w, n in skip_before])},
                                    m.token || ' ' || coalesce(m.next, ''))""",
