@@ -644,11 +644,14 @@ def _evaluate(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
         con,
         "qc_stated",
         f"""WITH rel_match AS (
-               SELECT DISTINCT t.token, w.atom
-               FROM (SELECT DISTINCT token FROM qc_tokens) t JOIN qc_rel_words w
-                 ON t.token = w.word OR (length(w.word) >= 4 AND length(t.token) >= 4
-                                         AND t.token NOT IN (SELECT word FROM qc_dict)
-                                         AND damerau_levenshtein(t.token, w.word) <= 1)
+               -- the words themselves, and (compared with each word only) the distinct typos
+               SELECT word AS token, atom FROM qc_rel_words
+               UNION
+               SELECT t.token, w.atom
+               FROM (SELECT DISTINCT token FROM qc_tokens
+                     WHERE length(token) >= 4 AND token NOT IN (SELECT word FROM qc_dict)) t
+               JOIN qc_rel_words w ON length(w.word) >= 4 AND abs(length(w.word) - length(t.token)) <= 1
+                AND damerau_levenshtein(t.token, w.word) <= 1
            ), m AS (
                -- the words around each side word, read from the answer's word list (no self-join)
                SELECT k.aid, k.i, k.token, r.atom, b.tokens[k.i - 1] AS prev, b.tokens[k.i + 1] AS next,
