@@ -121,7 +121,7 @@ COMPASS_PHRASES: dict[str, tuple[str, ...]] = {
     "behind-left": ("northwest of",),
     "behind-right": ("northeast of",),
 }
-# How people say "near" on a table: mostly by contact ("so it touches", "against", "flush with":
+# How people say "near" on a table: mostly by contact ("touches", "touching", "against", "flush":
 # about 18% of real texts use a contact word, under 4% "next to", "beside", "by" or "near").
 # Phrases that read in every frame ("so that it is ...", "..., put the mug").
 TOUCH_PHRASES: tuple[str, ...] = (

@@ -7,8 +7,8 @@ over the workspace (no Python loop over answers), then
    or ``review``) and a reason a person can read;
 2. **worker statistics** (``qc_workers``): answers, failure rate (share of answers failing a
    reject rule), median seconds per pair, gold agreement; a worker is *flagged* for a high failure
-   rate, low accuracy (gold and peers) or implausibly fast work, and every answer of a flagged worker goes
-   to review at least;
+   rate, low accuracy (gold units and peers) or implausibly fast work, and every answer of a
+   flagged worker goes to review at least;
 3. **decisions** per answer (``qc_answer_decisions``) and per assignment (``qc_decisions``): an
    answer is rejected by any reject-level failure, sent to review by a review-level one or a
    flagged worker, approved otherwise. An assignment is rejected when at least
