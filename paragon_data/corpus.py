@@ -217,9 +217,9 @@ def relation_of(item: CorpusText, names: Sequence[str]) -> str | None:
     """The relation ``item``'s text states to the block it ends nearest, as ours, or None.
 
     The corpus's direction (``item.relation``) is measured from the nearest block in the final
-    state, whatever the text says; a text that places the block against another one ("Move block
-    6 just above and to the left of block 3", where block 9 ends nearest) states nothing about
-    the nearest block, and on a pair of that direction it would look wrong. So the direction
+    state, whatever the text says; a text that places the block against another one ("left of
+    block 3" where block 9 ends nearest) states nothing about the nearest block, and on a pair
+    of that direction it would look wrong. So the direction
     counts only when the text names the nearest block (``adapt`` swaps it for the reference).
     """
     marker = "\x00reference\x00"

@@ -79,7 +79,7 @@ def test_a_direction_counts_only_where_the_text_names_the_nearest_block(corpus) 
 
 @needs_corpus
 def test_a_mistyped_block_number_becomes_another_object(corpus) -> None:
-    """Boards hold blocks 1 to 20: "just above block 111" is a typo, still a block the person
+    """Boards hold blocks 1 to 20: "block 111" is a typo, still a block the person
     names, so the adapter puts another object of the scene there (QC would otherwise see an
     object our scene cannot have, and reject the person's honest text as off-topic)."""
     names = block_names(corpus)

@@ -442,7 +442,7 @@ def test_real_texts_pass_every_rule_and_unmodified_ones_are_off_topic(make_works
     after, _ = real_text(corpus, None, r"\bafter\b", "the green block", "the silver can", "the red mug")  # order
     ordinal, _ = real_text(corpus, "left", r"\bsecond open space\b", *mug)
     formulaic, _ = real_text(corpus, "left", r"^move the \w+ block to the left of the \w+ block\.?$", *mug)
-    mistyped, _ = real_text(corpus, None, r"\bblock \d{3,}\b", *mug)  # "just above block 111": a typo
+    mistyped, _ = real_text(corpus, None, r"\bblock \d{3,}\b", *mug)  # "block 111": a typo for a block number
     _, unmodified = real_text(corpus, "left", r"^place block \d+ west of block \d+\.$", *mug)
     _, unmodified_logo = real_text(corpus, "left", r"^move the \w+ block to the left of the \w+ block\.?$", *mug)
     t0 = datetime(2026, 3, 1, 12, 0, 0)
@@ -500,11 +500,11 @@ def test_a_side_said_of_it_is_the_references_side(make_workspace, tmp_path, corp
     ws = make_workspace()
     seed_workspace(ws, gold=(2, 3, 4))  # green block behind the can; teddy bear in front of the box; ball right
     bear, block = ("the brown teddy bear", "the orange box"), ("the green block", "the silver can")
-    # "Move block 2 so that block 1 is immediately above it": block 2 goes below (in front of) block 1
+    # a block put so that another one is immediately above it goes below (in front of) that one
     said = r"^move block \d+ so that block \d+ is (?:immediately |directly )?above it\.?$"
     below_it, _ = real_text(corpus, "front", said, *bear)
     wrong, _ = real_text(corpus, "front", said, *block)
-    # "... so that it is one row above the Coca-cola cube and one row to the right of it": "it" is the cube
+    # "so that it is one row above the X cube and one row to the right of it": there "it" is the cube
     right_of_it, _ = real_text(corpus, "behind-right", r"so that it is one row above .* to the right of it\.?$",
                                "the purple ball", "the black cup")  # fmt: skip
     load(ws, tmp_path, [
