@@ -47,6 +47,9 @@ _UNITS = (
     r"squares?|steps?|times?|cubes?\s+(?:width|length)s?|widths?|lengths?|block-widths?|%|percent|and\s+a\s+half"
 )
 _ALIASES = {"coke": "coca cola"}
+# "block 111" on a board of blocks 1-20: a number after "block" that names no block, unless a
+# unit follows it ("block 2 spaces").
+_UNKNOWN_NUMBER = rf"(?:the\s+)?\b{_HEAD}\s+(?:(?:number|no\.?|#)\s*)?(?<![\w.])\d+(?![\w%]|\.\d)(?!\s*(?:{_UNITS})\b)"
 _NUMBER_WORDS = (
     "zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine", "ten", "eleven", "twelve",
     "thirteen", "fourteen", "fifteen", "sixteen", "seventeen", "eighteen", "nineteen", "twenty",
@@ -188,12 +191,15 @@ def adapt(item: CorpusText, names: Sequence[str], target: str, reference: str, o
     patterns = [
         (n, re.compile(_name_regex(n, item.decoration, bare=n in given), re.IGNORECASE)) for n in dict.fromkeys(order)
     ]
+    if item.decoration == "digit":  # a mistyped number is still a block ("above block 111"): another object
+        patterns.append((None, re.compile(_UNKNOWN_NUMBER, re.IGNORECASE)))
     spans: list[tuple[int, int, str]] = []
     taken = [False] * len(source)
-    for name, pattern in patterns:
+    for key, pattern in patterns:
         for match in pattern.finditer(source):
             if any(taken[match.start() : match.end()]):
                 continue
+            name = key if key is not None else match.group(0).lower()
             if name not in given:
                 given[name] = spare[len(given) % len(spare)]
             phrase = given[name] + ("'s" if match.group(0).lower().endswith("'s") else "")
@@ -205,6 +211,19 @@ def adapt(item: CorpusText, names: Sequence[str], target: str, reference: str, o
             phrase = phrase[:1].upper() + phrase[1:]
         text = text[:start] + phrase + text[end:]
     return text
+
+
+def relation_of(item: CorpusText, names: Sequence[str]) -> str | None:
+    """The relation ``item``'s text states to the block it ends nearest, as ours, or None.
+
+    The corpus's direction (``item.relation``) is measured from the nearest block in the final
+    state, whatever the text says; a text that places the block against another one ("left of
+    block 3" where block 9 ends nearest) states nothing about the nearest block, and on a pair
+    of that direction it would look wrong. So the direction
+    counts only when the text names the nearest block (``adapt`` swaps it for the reference).
+    """
+    marker = "\x00reference\x00"
+    return item.relation if marker in adapt(item, names, "\x00target\x00", marker, ["\x00other\x00"]) else None
 
 
 def corpus_path(root: Path) -> Path:
