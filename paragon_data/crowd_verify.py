@@ -137,10 +137,19 @@ _KINDS_STREAM, _PERSONA_STREAM, _PICK_STREAM, _ANSWER_STREAM = 10, 11, 12, 13
 _PLACEMENTS = GenerateConfig(placement_margin=0.0)
 _DIRECTION_OF_ATOMS: dict[frozenset[str], str] = {frozenset(RELATION_ATOMS[r]): r for r in DIRECTIONS}
 _WORD = re.compile(r"[a-z]+")
-# "either of the mugs", "any of", "one of", "left of a mug": the writer says any of them will do, so a
+# "either of the mugs", "any of the", "one of the", "a mug": the writer says any of them will do, so a
 # verifier answers "several places fit" less often (by this factor).
-_FREE_CHOICE = re.compile(r"\b(either|any|one) of\b|\b(of|to|near|by|beside|and) an? ")
-FREE_CHOICE_FACTOR = 0.3
+FREE_CHOICE_FACTOR = 0.1
+_FREE_ARTICLES = ("a", "an", "either", "any")
+_FREE_QUANTIFIERS = ("either", "any", "one")
+# How people pick one of several alike objects by where it stands in the image, after its noun:
+# "the block on the left (side)", "the box at the top", "the cup furthest right", "the bowl nearest
+# the bottom", "the mug closest to you", "the box furthest away". The side is read with the one
+# vocabulary (``relations.RELATION_WORDS``: "top" is behind; a superlative states its comparative's
+# side, "closest" as "closer": nearer the camera).
+_POSITION_PREPOSITIONS = ("on", "at")
+_POSITION_FILLERS = ("to", "from", "the")
+_VIEWER_WORDS = ("away", "you")  # "furthest away", "closest to you": the superlative's own side
 # Every word that names some kind of the catalog: one of them naming nothing in the scene is a
 # sign the text is about another picture ("the yellow box").
 _CATALOG_KIND_WORDS = frozenset(w for kind in KINDS for w in kind_terms(kind))
@@ -277,12 +286,16 @@ class Mention:
     """One noun phrase of the text that names objects of the scene: the kinds its noun can be,
     the colour and size words just before it ("the small red mug"), and the atoms stated in the
     words that lead up to it from the phrase before ("... and just left of the bowl"; the last
-    phrase also takes the words after it: "so the bowl is on its left")."""
+    phrase also takes the words after it: "so the bowl is on its left"), the side it picks one of
+    several alike objects by ("the block furthest right") and whether any of them will do ("one
+    of the blocks")."""
 
     kinds: frozenset[str]
     colours: frozenset[str]
     sizes: frozenset[str]
     atoms: frozenset[str] = frozenset()
+    pick: str | None = None  # the side the phrase picks its object by ("the block furthest right": right)
+    free: bool = False  # the words say any object it names will do ("either of the mugs", "a mug")
 
     def matches(self, obj: ObjectWords) -> bool:
         """Whether the phrase can mean ``obj``."""
@@ -352,9 +365,49 @@ def _atoms(words: Sequence[str]) -> frozenset[str]:
     return frozenset(atoms)
 
 
-def _mentions(words: Sequence[str], objects: Sequence[ObjectWords]) -> list[Mention]:
+def _side(word: str) -> str | None:
+    """The one side (left, right, front, behind) a word of the vocabulary (or a typo of one)
+    states, else None."""
+    atoms = RELATION_WORDS.get(_as_meant(word, RELATION_WORDS) or "", ())
+    return atoms[0] if len(atoms) == 1 and atoms[0] in OPPOSITE_ATOMS else None
+
+
+def _position(words: Sequence[str], after: int) -> tuple[str | None, int]:
+    """The side a noun phrase picks its object by, from the words at ``after`` on (the forms of
+    ``_POSITION_PREPOSITIONS``' comment), and how many words say it; (None, 0) when they pick none
+    ("the mug on the left of the bowl" says where to put something, not which mug)."""
+    w = [*words[after : after + 5], *[""] * 5]
+    if w[0] in _POSITION_PREPOSITIONS and w[1] == "the" and (side := _side(w[2])):
+        n = 4 if w[3] == "side" else 3
+        return (None, 0) if w[n] in ("of", "to") else (side, n)
+    own = _side(w[0][:-3] + "er") if w[0].endswith("est") else None
+    if own is None:
+        return None, 0
+    n = 1
+    while w[n] in _POSITION_FILLERS and n < 3:
+        n += 1
+    if side := _side(w[n]):
+        return side, n + 1
+    return (own, n + 1) if w[n] in _VIEWER_WORDS else (None, 0)
+
+
+def _free(words: Sequence[str], start: int) -> bool:
+    """Whether the words before the noun at ``start`` say any object it names will do: "a (red)
+    mug", "either mug", "one of the (two) mugs", "either of the", "any of the"."""
+    j = start
+    while j > 0 and (words[j - 1] in _COLOUR_WORDS or words[j - 1] in _SIZE_WORDS or words[j - 1] == "two"):
+        j -= 1
+    before = list(words[max(0, j - 3) : j])
+    return before[-1:] in ([a] for a in _FREE_ARTICLES) or (
+        len(before) == 3 and before[0] in _FREE_QUANTIFIERS and before[1:] == ["of", "the"]
+    )
+
+
+def _mentions(words: Sequence[str], objects: Sequence[ObjectWords]) -> tuple[list[Mention], list[str]]:
     """The noun phrases naming the scene's kinds: a run of kind words ("lego brick"), the colour
-    and size words among the ``_MODIFIER_SPAN`` words before it, the atoms leading up to it."""
+    and size words among the ``_MODIFIER_SPAN`` words before it, the side it picks its object by
+    (words that then state no side of the move), whether any will do, the atoms leading up to it;
+    and the words with those that pick an object blanked."""
     kind_words = {kind: set(kind_terms(kind)) for kind in {o.kind for o in objects}}
     vocabulary = {w for terms in kind_words.values() for w in terms}
     meant = [_as_meant(w, vocabulary) for w in words]
@@ -367,6 +420,10 @@ def _mentions(words: Sequence[str], objects: Sequence[ObjectWords]) -> list[Ment
         if meant[i] is not None:
             spans.append((i, end))
         i = end + 1
+    picks = [_position(words, end + 1) for _, end in spans]
+    plain = list(words)  # the words with those that pick an object blanked: they state no side
+    for (_, end), (_, length) in zip(spans, picks):
+        plain[end + 1 : end + 1 + length] = [""] * length
     mentions = []
     for n, (start, end) in enumerate(spans):
         run = set(meant[start : end + 1])
@@ -376,37 +433,48 @@ def _mentions(words: Sequence[str], objects: Sequence[ObjectWords]) -> list[Ment
         before = words[max(0, start - _MODIFIER_SPAN) : start]
         colours = {_COLOUR_WORDS[m] for w in before if (m := _as_meant(w, _COLOUR_WORDS))}
         sizes = {_SIZE_WORDS[w] for w in before if w in _SIZE_WORDS}
-        lead = words[spans[n - 1][1] + 1 if n else 0 : start]
+        lead = plain[spans[n - 1][1] + 1 if n else 0 : start]
         if n == len(spans) - 1:
-            lead = [*lead, "", *words[end + 1 :]]
-        mentions.append(Mention(frozenset(kinds), frozenset(colours), frozenset(sizes), _atoms(lead)))
-    return mentions
+            lead = [*lead, "", *plain[end + 1 :]]
+        words_of = (frozenset(kinds), frozenset(colours), frozenset(sizes))
+        mentions.append(Mention(*words_of, atoms=_atoms(lead), pick=picks[n][0], free=_free(words, start)))
+    return mentions, plain
 
 
 def read_instruction(text: str, scene: VerifyScene) -> Reading:
     """What the words of ``text`` say about ``scene`` (module docstring)."""
     words = _WORD.findall(text.lower())
     objects = scene.objects
-    mentions = tuple(_mentions(words, objects))
+    found, plain = _mentions(words, objects)
+    mentions = tuple(found)
     target = objects[scene.program.target]
     colours = set(colour_terms(target.colour))
     names_target = any(m.matches(target) for m in mentions) or (not mentions and bool(colours & set(words)))
     scene_words = {w for o in objects for w in kind_terms(o.kind)}
     foreign = next((w for w in words if w in _CATALOG_KIND_WORDS and w not in scene_words), None)
-    return Reading(_atoms(words), mentions, names_target, foreign)
+    return Reading(_atoms(plain), mentions, names_target, foreign)
 
 
 def _phrases(slot: Sequence[int], reading: Reading, scene: VerifyScene) -> list[Mention]:
     """The phrases a reader attaches to one reference: those that can mean it (a text that names
-    it in no phrase, or with a wrong colour, says nothing of it)."""
-    return [m for m in reading.mentions if any(m.matches(scene.objects[i]) for i in slot)]
+    it in no phrase, with a wrong colour, or picks another of its kind, says nothing of it)."""
+    return [m for m in reading.mentions if set(_can_mean(m, scene)) & set(slot)]
 
 
-def _meant(phrases: Sequence[Mention], scene: VerifyScene) -> tuple[int, ...]:
-    """Every object but the moved one that the most specific of ``phrases`` can mean."""
+def _can_mean(phrase: Mention, scene: VerifyScene) -> tuple[int, ...]:
+    """Every object but the moved one that ``phrase`` can mean: of several, the one farthest to
+    the side it picks by ("the block furthest right")."""
     others = [i for i in range(len(scene.objects)) if i != scene.program.target]
-    candidates = [tuple(i for i in others if m.matches(scene.objects[i])) for m in phrases]
-    return min(candidates, key=len)
+    candidates = tuple(i for i in others if phrase.matches(scene.objects[i]))
+    if phrase.pick is None or len(candidates) < 2:
+        return candidates
+    viewer = scene.layout.frame.to_viewer(scene.layout.centres[list(candidates)])
+    return (candidates[int(np.argmax(viewer @ np.array(DIRECTIONS[phrase.pick])))],)
+
+
+def _meant(phrases: Sequence[Mention], scene: VerifyScene) -> tuple[tuple[int, ...], bool]:
+    """The objects the most specific of ``phrases`` can mean, and whether it says any will do."""
+    return min(((_can_mean(m, scene), m.free) for m in phrases), key=lambda meant: len(meant[0]))
 
 
 def _understood_relation(relation: str, atoms: frozenset[str]) -> str | None:
@@ -427,7 +495,14 @@ def understood_program(reading: Reading, scene: VerifyScene) -> Program | None:
     """The task's program as the text tells it (module docstring); None when it tells no clause.
     A clause's relation is read from the atoms leading up to its references' phrases (the whole
     text's when those state none: "left of the bowl and the plate")."""
+    return _understood(reading, scene)[0]
+
+
+def _understood(reading: Reading, scene: VerifyScene) -> tuple[Program | None, bool]:
+    """``understood_program``, and whether the text says any object will do for every reference
+    that can mean several ("either of the mugs")."""
     clauses = []
+    free = True
     for clause in scene.program.clauses:
         phrases = [_phrases(slot, reading, scene) for slot in clause.candidates]
         if not phrases[0]:
@@ -438,9 +513,11 @@ def understood_program(reading: Reading, scene: VerifyScene) -> Program | None:
             relation = "near" if "near" in atoms else None
         if relation is None:
             continue
-        kept = tuple(_meant(p, scene) for p in (phrases if relation == "between" else phrases[:1]))
+        meant = [_meant(p, scene) for p in (phrases if relation == "between" else phrases[:1])]
+        kept = tuple(slot for slot, _ in meant)
+        free = free and all(any_will_do or len(slot) < 2 for slot, any_will_do in meant)
         clauses.append(Clause(relation=relation, refs=tuple(s[0] for s in kept), candidates=kept))
-    return Program(target=scene.program.target, clauses=tuple(clauses)) if clauses else None
+    return (Program(target=scene.program.target, clauses=tuple(clauses)) if clauses else None), free
 
 
 # --- answering ---------------------------------------------------------------------------------
@@ -484,7 +561,7 @@ def _placement(rng: np.random.Generator, program: Program, scene: VerifyScene) -
     points = feasible_placements(rng, program, scene.layout, _PLACEMENTS)
     if not len(points):
         return None
-    margins = program_margin(program, points, scene.layout) ** 2 + 1e-12
+    margins = program_margin(program, points, scene.layout) ** 3 + 1e-12
     return points[int(rng.choice(len(points), p=margins / margins.sum()))]
 
 
@@ -492,7 +569,7 @@ def _good_answer(
     verifier: Verifier, rng: np.random.Generator, text: str, scene: VerifyScene, image_size: tuple[int, int]
 ) -> Answer:
     reading = read_instruction(text, scene)
-    program = understood_program(reading, scene) if reading.names_target else None
+    program, free = _understood(reading, scene) if reading.names_target else (None, False)
     if program is None:
         if rng.random() < verifier.patience:
             why = "not_in_scene" if reading.foreign else ("no_object" if not reading.names_target else "no_place")
@@ -500,7 +577,7 @@ def _good_answer(
         guess = scene.layout.centres[int(rng.integers(len(scene.objects)))] + rng.normal(0.0, 0.1, size=2)
         return Answer("placed", _miss(verifier, rng, _pixel(scene, guess, image_size), image_size), "")
     several = [c for c in program.clauses if any(len(slot) > 1 for slot in c.candidates)]
-    rate = verifier.several_rate * (FREE_CHOICE_FACTOR if _FREE_CHOICE.search(text.lower()) else 1.0)
+    rate = verifier.several_rate * (FREE_CHOICE_FACTOR if free else 1.0)
     if several and rng.random() < rate:
         kind = scene.objects[several[0].candidates[0][0]].kind
         return Answer("several_fit", None, _reason(verifier, rng, "several", kind))

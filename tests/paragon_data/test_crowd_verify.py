@@ -296,6 +296,135 @@ def test_a_wrong_side_is_clicked_on_the_wrong_side() -> None:
         assert answer.verdict == "placed" and bool(holds(scene.program, point[None], scene.layout)[0]) is expected
 
 
+# --- instructions as people write them (issue #32) ---------------------------------------------
+# A row of objects across the middle of the table, seen from the nominal camera: the red mug to
+# move, off the table in front (so no task already holds where it stands); two alike yellow
+# blocks, left and right; two alike blue bowls between them, the right one farther back.
+_ROW = (
+    ("mug-red", "mug", "red", (0.0, -0.5)),
+    ("block-yellow", "block", "yellow", (-0.25, 0.05)),
+    ("block-yellow", "block", "yellow", (0.25, 0.05)),
+    ("bowl-blue", "bowl", "blue", (-0.05, 0.1)),
+    ("bowl-blue", "bowl", "blue", (0.1, 0.12)),
+)
+
+
+def _row_scene(relation: str, *candidates: tuple[int, ...]) -> V.VerifyScene:
+    """``_ROW`` with the task "the red mug <relation> <candidates>", positions in the viewer's
+    frame (metres right, metres away from the camera)."""
+    camera = _toy_scene().camera
+    frame = Frame.from_camera(camera.eye, camera.target, camera.up)
+    axes = np.array([frame.right, frame.away])
+    layout = Layout(
+        centres=np.array([xy for *_, xy in _ROW]) @ axes,
+        radii=np.array([0.04, 0.03, 0.03, 0.06, 0.06]),
+        frame=frame,
+        bounds=(-0.4, 0.4, -0.27, 0.3),
+    )
+    objects = tuple(ObjectWords(c, kind, colour, "medium") for c, kind, colour, _ in _ROW)
+    clause = Clause(relation, tuple(slot[0] for slot in candidates), tuple(candidates))
+    return V.VerifyScene("row", objects, Program(target=0, clauses=(clause,)), layout, camera)
+
+
+def _followed(text: str, scene: V.VerifyScene, tries: int = 10) -> float:
+    """Share of a careful good verifier's answers to ``text`` whose click satisfies the task's
+    program (a click misses now and then: the error has a heavy tail)."""
+    good = V.Verifier(**{**_verifier_fields(), "kind": "good", "several_rate": 0.0})
+    hits = 0
+    for seed in range(tries):
+        answer = V.answer_unit(good, np.random.default_rng(seed), text, scene, (640, 480))
+        if answer.verdict == "placed":
+            point = scene.camera.pixel_to_table(np.array([answer.click]))[0, :2]
+            hits += bool(holds(scene.program, point[None], scene.layout)[0])
+    return hits / tries
+
+
+@pytest.mark.parametrize(
+    ("text", "relation", "reference"),
+    [
+        ("The red mug should be below and to the left of the blue bowl on the left.", "front-left", 3),
+        ("Move the mug above the yellow block on the right.", "behind", 2),
+        ("Push the red mug to the bottom right corner of the blue bowl on the right", "front-right", 4),
+    ],
+)
+def test_image_sense_words_are_read_as_the_picture_shows(text: str, relation: str, reference: int) -> None:
+    assert 0.8 <= _followed(text, _row_scene(relation, (reference,)))
+
+
+def test_compass_words_are_read_in_the_viewers_frame() -> None:
+    assert 0.8 <= _followed(
+        "Place the red mug northwest of the yellow block on the right", _row_scene("behind-left", (2,))
+    )
+
+
+@pytest.mark.parametrize(
+    "text", ["Move the mug beside the blue bowl on the left.", "put the mug by the blue bowl on the left"]
+)
+def test_beside_and_by_are_near(text: str) -> None:
+    scene = _row_scene("near", (3,))
+    assert V.understood_program(V.read_instruction(text, scene), scene).relations == ("near",)
+    assert 0.8 <= _followed(text, scene)
+
+
+def test_between_takes_both_references() -> None:
+    scene = _row_scene("between", (1,), (2,))
+    assert 0.8 <= _followed(
+        "Put the red mug between the yellow block on the left and the yellow block on the right.", scene
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "reference"),
+    [
+        ("The red mug should be below and to the left of the yellow block furthest right.", 2),
+        ("The red mug should be in front of the yellow block on the left side", 1),
+        ("put the mug behind the bowl nearest the top", 4),
+        ("put the mug in front of the blue bowl closest to you", 3),
+    ],
+)
+def test_a_superlative_or_side_after_the_noun_picks_one_of_alike_objects(text: str, reference: int) -> None:
+    relation = "front-left" if "left of" in text else ("behind" if "behind" in text else "front")
+    scene = _row_scene(relation, (reference,))
+    reading = V.read_instruction(text, scene)
+    assert V.understood_program(reading, scene).clauses[0].candidates == ((reference,),)
+    assert reading.mentions[-1].atoms <= {"front", "left", "behind"}  # the picking side states no side of the move
+    assert 0.8 <= _followed(text, scene)
+
+
+def test_the_other_extreme_is_clicked_at_the_other_object() -> None:
+    text = "The red mug should be below and to the left of the yellow block furthest left."
+    assert _followed(text, _row_scene("front-left", (2,))) <= 0.2  # the words pick the left block
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "Move the red mug so it is above and to the left of either of the yellow blocks.",
+        "The red mug should be behind one of the blocks.",
+        "Please place the mug right from a yellow block",
+        "put the mug behind any of the two yellow blocks",
+    ],
+)
+def test_words_that_say_any_will_do_are_followed_and_rarely_called_several(text: str) -> None:
+    relation = "behind-left" if "left of" in text else ("right" if "right from" in text else "behind")
+    scene = _row_scene(relation, (1, 2))
+    reading = V.read_instruction(text, scene)
+    assert reading.mentions[-1].free
+    assert 0.8 <= _followed(text, scene)
+    vague = text.replace("either of the yellow blocks", "the yellow block").replace("one of the", "the")
+    vague = vague.replace("from a", "from the").replace("any of the two yellow blocks", "the block")
+    assert not V.read_instruction(vague, scene).mentions[-1].free
+
+
+def test_just_below_is_in_front() -> None:
+    assert 0.8 <= _followed("Set the mug just below the blue bowl on the right.", _row_scene("front", (4,)))
+
+
+def test_typos_are_read_as_meant() -> None:
+    scene = _row_scene("behind", (2,))
+    assert 0.8 <= _followed("Plae the red mug bheind the yellow blcok on the rigth.", scene)
+
+
 def _toy_scene() -> V.VerifyScene:
     """A red mug in front of a blue bowl, a green bowl beyond, seen from the nominal camera."""
     camera = Camera(eye=NOMINAL_EYE, target=NOMINAL_TARGET, up=(0.0, 0.0, 1.0), fov_deg=NOMINAL_FOV_DEG,
