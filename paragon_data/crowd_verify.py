@@ -139,7 +139,7 @@ _DIRECTION_OF_ATOMS: dict[frozenset[str], str] = {frozenset(RELATION_ATOMS[r]): 
 _WORD = re.compile(r"[a-z]+")
 # "either of the mugs", "any of the", "one of the", "a mug": the writer says any of them will do, so a
 # verifier answers "several places fit" less often (by this factor).
-FREE_CHOICE_FACTOR = 0.1
+FREE_CHOICE_FACTOR = 0.3
 _FREE_ARTICLES = ("a", "an", "either", "any")
 _FREE_QUANTIFIERS = ("either", "any", "one")
 # How people pick one of several alike objects by where it stands in the image, after its noun:
