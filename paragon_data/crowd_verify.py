@@ -19,7 +19,12 @@ against the scene in the image. ``read_instruction`` finds the noun phrases that
 objects (kinds and their synonyms, ``qc.kind_terms``, with the colour and size words before
 them, ``qc.colour_terms``; a one-letter typo in a word that is no English word is read as
 meant) and the sides and relations stated before each phrase (the one vocabulary,
-``relations.RELATION_WORDS``, with its "right next to", "on top of" and "on its left" rules).
+``relations.RELATION_WORDS``, with its "right next to", "on top of" and "on its left" rules:
+"below and to the left of" is front-left, "northwest of" behind-left, "beside" near). A side
+said after a noun picks one of several alike objects, the one farthest that way in the picture,
+and states no side of the move ("the block furthest right", "the bowl on the left", "the box at
+the top", "the mug closest to you"); "either of the", "one of the", "any of the" and "a" before a
+phrase say any object it names will do.
 ``understood_program`` rebuilds the task's program as the text tells it. A reader attaches to
 each clause the phrases that can mean its reference (no parser: a text that names the
 reference in no phrase, or with a wrong colour, says nothing of that clause, which is then
@@ -29,13 +34,13 @@ opposite (the verifier follows the words, so the click lands wrong), "near" when
 vague ("by the bowl"). Each reference is every object its phrase can mean (an under-specified
 "the bowl" fits several bowls). The verifier places the object where the understood program
 holds, as the generator would (``tasks.feasible_placements``), preferring places where it
-plainly holds (chance in proportion to the squared margin: people put the object well inside
+plainly holds (chance in proportion to the cubed margin: people put the object well inside
 "left of the bowl", not on its edge), projects that point with the scene's stored camera
 (``Camera.project``) and misses it by a human pixel error: a Student-t (heavy tail) scaled to
 0.8-2.5% of the image width. A text that names no object of the scene, not the moved one, or no
 place it can read is answered "cannot follow" (now and then with a guess), as is one whose place
 the object already holds; words that fit several objects get "several places fit" at the
-verifier's own rate, less often where the text says any will do ("either of the mugs").
+verifier's own rate, less often where the words say any will do for every such phrase.
 
 The author's kind in the write batch's ``simulated_workers.json`` is deliberately *not* used:
 a verifier cannot know who wrote a text, and ``benchmarks/verify.py`` measures how well
@@ -398,7 +403,7 @@ def _free(words: Sequence[str], start: int) -> bool:
     while j > 0 and (words[j - 1] in _COLOUR_WORDS or words[j - 1] in _SIZE_WORDS or words[j - 1] == "two"):
         j -= 1
     before = list(words[max(0, j - 3) : j])
-    return before[-1:] in ([a] for a in _FREE_ARTICLES) or (
+    return (before[-1] if before else "") in _FREE_ARTICLES or (
         len(before) == 3 and before[0] in _FREE_QUANTIFIERS and before[1:] == ["of", "the"]
     )
 
@@ -557,7 +562,7 @@ def _miss(verifier: Verifier, rng: np.random.Generator, uv: np.ndarray, image_si
 
 def _placement(rng: np.random.Generator, program: Program, scene: VerifyScene) -> np.ndarray | None:
     """A place where ``program`` holds, the plainer the likelier (chance in proportion to the
-    squared margin); None where the generator's sampler finds none (or the object is already there)."""
+    cubed margin); None where the generator's sampler finds none (or the object is already there)."""
     points = feasible_placements(rng, program, scene.layout, _PLACEMENTS)
     if not len(points):
         return None
