@@ -1017,7 +1017,9 @@ def _worker_evidence(con: duckdb.DuckDBPyConnection, config: QCConfig) -> None:
                 unfollowed,
                 beta_below(config.worker_min_followed, followed, unfollowed),
             )
-            for worker, passed, missed, agreed, disagreed, ok, failed, vg_passed, vg_missed, followed, unfollowed in rows
+            for worker, passed, missed, agreed, disagreed, ok, failed, vg_passed, vg_missed, followed, unfollowed in (
+                rows
+            )
         ],
         "worker_id VARCHAR, gold_passed INTEGER, gold_missed INTEGER, peers_agreed INTEGER, peers_disagreed INTEGER, "
         "p_inaccurate DOUBLE, p_failing DOUBLE, vg_passed INTEGER, vg_missed INTEGER, p_misplacing DOUBLE, "
