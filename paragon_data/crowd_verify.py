@@ -107,10 +107,10 @@ from paragon_data.relations import (
     OPPOSITE_ATOMS,
     RELATION_ATOMS,
     RELATION_WORDS,
-    Frame,
     Layout,
 )
 from paragon_data.tasks import feasible_placements
+from paragon_data.verification import load_geometry
 from paragon_data.workspace import Workspace
 
 __all__ = [
@@ -243,44 +243,28 @@ class VerifyScene:
 
 
 def load_verify_scenes(ws: Workspace, task_ids: Sequence[str]) -> dict[str, VerifyScene]:
-    """Scenes of ``task_ids`` from the workspace database (CrowdError if any is missing)."""
+    """Scenes of ``task_ids`` from the workspace database (CrowdError if any is missing): the
+    geometry ingest scores clicks with (``verification.load_geometry``) and the objects' words."""
     with ws.connect(read_only=True) as con:
-        tasks = con.execute(
-            "SELECT t.task_id, t.scene_id, t.program, s.camera, s.frame_right, s.frame_away, s.workspace_bounds "
-            "FROM tasks t JOIN scenes s USING (scene_id) WHERE t.task_id IN (SELECT unnest(?::VARCHAR[]))",
-            [list(task_ids)],
-        ).fetchall()
+        geometry = load_geometry(con, list(task_ids))
         objects = con.execute(
-            "SELECT scene_id, catalog_id, kind, colour, size, x, y, footprint_radius FROM objects "
-            "WHERE scene_id IN (SELECT unnest(?::VARCHAR[])) ORDER BY scene_id, obj_index",
-            [sorted({row[1] for row in tasks})],
+            "SELECT t.task_id, o.catalog_id, o.kind, o.colour, o.size FROM tasks t JOIN objects o USING (scene_id) "
+            "WHERE t.task_id IN (SELECT unnest(?::VARCHAR[])) ORDER BY t.task_id, o.obj_index",
+            [sorted(geometry)],
         ).fetchall()
-    missing = sorted(set(task_ids) - {row[0] for row in tasks})
+    missing = sorted(set(task_ids) - set(geometry))
     if missing:
         raise CrowdError(
             f"{len(missing)} task(s) of the batch are not in the workspace {ws.root} (e.g. {missing[0]}); "
             "pass the workspace the batch was made from with -w"
         )
-    by_scene: dict[str, list[tuple]] = {}
-    for row in objects:
-        by_scene.setdefault(row[0], []).append(row)
-    scenes = {}
-    for task_id, scene_id, program, camera, right, away, bounds in tasks:
-        rows = by_scene[scene_id]
-        layout = Layout(
-            centres=np.array([(r[5], r[6]) for r in rows], float),
-            radii=np.array([r[7] for r in rows], float),
-            frame=Frame(right=tuple(right), away=tuple(away)),
-            bounds=tuple(float(b) for b in bounds),
-        )
-        scenes[task_id] = VerifyScene(
-            task_id=task_id,
-            objects=tuple(ObjectWords(catalog_id=r[1], kind=r[2], colour=r[3], size=r[4]) for r in rows),
-            program=Program.from_json(program),
-            layout=layout,
-            camera=Camera.from_json(camera),
-        )
-    return scenes
+    words: dict[str, list[ObjectWords]] = {}
+    for task_id, catalog_id, kind, colour, size in objects:
+        words.setdefault(task_id, []).append(ObjectWords(catalog_id=catalog_id, kind=kind, colour=colour, size=size))
+    return {
+        task_id: VerifyScene(task_id, tuple(words[task_id]), g.program, g.layout, g.camera)
+        for task_id, g in geometry.items()
+    }
 
 
 # --- reading an instruction --------------------------------------------------------------------
