@@ -748,8 +748,7 @@ def simulate_batch(
         raise CrowdError(
             f"--workers {config.workers}: each HIT needs {assignments} distinct workers; use at least {assignments}"
         )
-    results_path = batch_dir / RESULTS_NAME
-    check_overwrite(results_path, force)
+    check_overwrite(batch_dir / RESULTS_NAME, force)
     columns = manifest["input_columns"]
     inputs = read_inputs(batch_dir, columns)
     task_ids = [u["task_id"] for h in manifest["hits"] for u in h["units"]]
@@ -819,18 +818,34 @@ def simulate_batch(
             )
         if on_hit:
             on_hit(number, total)
+    return write_simulation(batch_dir, manifest, config, rows, columns, personas, done_by, BAD_KINDS)
+
+
+def write_simulation(
+    batch_dir: Path,
+    manifest: Mapping[str, Any],
+    config: CrowdConfig,
+    rows: Sequence[Mapping[str, str]],
+    columns: Sequence[str],
+    pool: Sequence[Any],
+    done_by: Mapping[int, int],
+    bad_kinds: Sequence[str],
+    extra: Mapping[str, Any] | None = None,
+) -> SimulationSummary:
+    """A filled batch's ``results.csv`` and ``simulated_workers.json`` (``write_workers_file``:
+    ``pool`` the personas, ``done_by`` their assignments by index), and its summary."""
+    results_path = batch_dir / RESULTS_NAME
     write_results_csv(results_path, rows, columns)
     kinds: dict[str, int] = {}
-    for p in personas:
+    for p in pool:
         kinds[p.kind] = kinds.get(p.kind, 0) + 1
     by_kind: dict[str, int] = {}
-    for worker, count in done_by.items():
-        kind = personas[worker].kind
-        by_kind[kind] = by_kind.get(kind, 0) + count
+    for index, count in done_by.items():
+        by_kind[pool[index].kind] = by_kind.get(pool[index].kind, 0) + count
     workers_path = batch_dir / WORKERS_NAME
-    write_workers_file(workers_path, manifest, config, personas, done_by, kinds, BAD_KINDS)
+    write_workers_file(workers_path, manifest, config, pool, done_by, kinds, bad_kinds, extra)
     return SimulationSummary(
-        batch_id=batch_id,
+        batch_id=manifest["batch_id"],
         results=results_path,
         workers_file=workers_path,
         assignments=len(rows),

@@ -79,7 +79,6 @@ from paragon_data.catalog import KINDS, PALETTE
 from paragon_data.config import CrowdConfig, GenerateConfig
 from paragon_data.crowd import (
     RESULTS_NAME,
-    WORKERS_NAME,
     CrowdError,
     SimulationSummary,
     approval_history,
@@ -91,12 +90,11 @@ from paragon_data.crowd import (
     mturk_like_id,
     read_inputs,
     worker_id_for,
-    write_workers_file,
+    write_simulation,
 )
 from paragon_data.hits import INPUT_NAME, load_manifest
 from paragon_data.instructions import ObjectWords, plural
 from paragon_data.lexicon import dictionary_words
-from paragon_data.mturk_format import write_results_csv
 from paragon_data.programs import Clause, Program, program_margin
 from paragon_data.qc import colour_terms, kind_terms
 from paragon_data.relations import (
@@ -677,8 +675,7 @@ def simulate_verify_batch(
     _check_manifest(batch_dir, manifest)
     settings = manifest["settings"]
     assignments = int(settings["assignments"])
-    results_path = batch_dir / RESULTS_NAME
-    check_overwrite(results_path, force)
+    check_overwrite(batch_dir / RESULTS_NAME, force)
     columns = _input_columns(batch_dir, manifest)
     inputs = read_inputs(batch_dir, columns)
     scenes = load_verify_scenes(ws, [u["task_id"] for h in manifest["hits"] for u in h["units"]])
@@ -733,22 +730,5 @@ def simulate_verify_batch(
             )  # fmt: skip
         if on_hit:
             on_hit(number, len(manifest["hits"]))
-    write_results_csv(results_path, rows, columns)
-    kinds: dict[str, int] = {}
-    for v in pool:
-        kinds[v.kind] = kinds.get(v.kind, 0) + 1
-    by_kind: dict[str, int] = {}
-    for index, count in done_by.items():
-        by_kind[pool[index].kind] = by_kind.get(pool[index].kind, 0) + count
-    workers_path = batch_dir / WORKERS_NAME
     extra = {"batch_kind": "verify", "source_batches": list(manifest.get("source_batches", []))}
-    write_workers_file(workers_path, manifest, config, pool, done_by, kinds, VERIFIER_BAD_KINDS, extra)
-    return SimulationSummary(
-        batch_id=batch_id,
-        results=results_path,
-        workers_file=workers_path,
-        assignments=len(rows),
-        workers_used=len(done_by),
-        kinds=kinds,
-        assignments_by_kind=by_kind,
-    )
+    return write_simulation(batch_dir, manifest, config, rows, columns, pool, done_by, VERIFIER_BAD_KINDS, extra)
