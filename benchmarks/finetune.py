@@ -1,6 +1,7 @@
 """Benchmark: fine-tuned vs not fine-tuned on the human test, with the simulated crowd as the humans.
 
-The issue's recipe: a model pretrained on the structured (templated) data, a simulated crowd
+The issue's recipe: a model pretrained on the structured (templated) data (the shipped checkpoint,
+``pretrained``, or with ``--pretrain`` one trained here first), a simulated crowd
 writing human-style instructions for HITs over the generated tasks (QC'd, split by scene into
 train / val / test), the pretrained model fine-tuned on the approved train instructions with
 early stopping on val, and both checkpoints evaluated on the human test. The full run asks for at
@@ -9,14 +10,16 @@ the not-fine-tuned one (the paper: 81.9 vs 70.4).
 
 ```bash
 python benchmarks/finetune.py --out /tmp/bench-ft --scenes 5200 --assignments 3 --test-size 2000 \
-    --pretrain-recipe pretrain --model recipe --pretrain-steps 6000 --finetune-steps 3000   # the full run
-python benchmarks/finetune.py --out /tmp/bench-ft --scenes 600 --pretrain-steps 800         # a small one
+    --finetune-steps 3000                                                    # the full run, from the shipped checkpoint
+python benchmarks/finetune.py --out /tmp/bench-ft --scenes 600               # a small one
+python benchmarks/finetune.py --out /tmp/bench-ft --scenes 600 --pretrain --pretrain-steps 800  # pretrained here
 ```
 
 It runs ``paragon_data.demo.run_demo`` with these sizes (so it resumes when re-run with the same
 arguments) and prints one JSON object: the data sizes, each stage's wall time, the success of
-both checkpoints on the human test (overall and per category, mean ± std over repeats), the
-difference, and whether the full-size conditions were met.
+both checkpoints on the human test under each metric (``success``, ``top1``, ``placeable``:
+overall, per category and per cell, mean ± std over repeats [95% bootstrap interval over
+tasks]), the difference, and whether the full-size conditions were met.
 """
 
 from __future__ import annotations
@@ -45,12 +48,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--bad-fraction", type=float, default=0.2)
     parser.add_argument("--test-size", type=int, default=2000, help="approved instructions in the human test")
     parser.add_argument("--val-fraction", type=float, default=0.1)
-    parser.add_argument("--pretrain-recipe", default="pretrain", help="pretrain (CPU) or pretrain_gpu")
+    parser.add_argument("--pretrain", action="store_true", help="pretrain here instead of using the shipped checkpoint")
+    parser.add_argument("--pretrain-recipe", default="pretrain", help="with --pretrain: pretrain (CPU) or pretrain_gpu")
     parser.add_argument(
         "--model",
         choices=("small", "recipe"),
         default="small",
-        help="small: the demo's model (K=16, T=4, D=64); recipe: the pretrain recipe's own model",
+        help="with --pretrain, small: the demo's model (K=16, T=4, D=64); recipe: the pretrain recipe's own model",
     )
     parser.add_argument("--pretrain-steps", type=int, default=800)
     parser.add_argument("--finetune-steps", type=int, default=600, help="at most; early stopping ends sooner")
@@ -63,10 +67,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
-    from paragon_data.cli.model import _quiet_transformers
+    from paragon_data.cli.common import quiet_transformers
     from paragon_data.demo import DEMO_MODEL, DemoConfig, run_demo
 
-    _quiet_transformers()
+    quiet_transformers()
 
     config = DemoConfig(
         scenes=args.scenes,
@@ -78,6 +82,7 @@ def main(argv: list[str] | None = None) -> dict:
         bad_fraction=args.bad_fraction,
         test_size=args.test_size,
         val_fraction=args.val_fraction,
+        pretrained="" if args.pretrain else "pretrained",
         pretrain_recipe=args.pretrain_recipe,
         model=dict(DEMO_MODEL) if args.model == "small" else {},
         pretrain_steps=args.pretrain_steps,
@@ -114,17 +119,10 @@ def main(argv: list[str] | None = None) -> dict:
             r[0]: {"kind": r[1], "steps": r[2], "status": r[3], "examples": r[4]}
             for r in con.execute("SELECT run_id, kind, last_step, status, n_examples FROM training_runs").fetchall()
         }
-        groups = {}
-        for which in ("pretrain", "finetune"):
-            eval_id = result.evaluations[f"{which} on collected/test"]["eval_id"]
-            groups[which] = {
-                name: {"success": round(100 * s, 2), "std": round(100 * sd, 2), "n": int(n)}
-                for name, s, sd, n in con.execute(
-                    "SELECT group_name, success, success_std, n_examples FROM evaluation_metrics WHERE eval_id = ? "
-                    "AND group_kind IN ('overall', 'category')",
-                    [eval_id],
-                ).fetchall()
-            }
+        groups = {
+            which: metric_groups(con, result.evaluations[f"{which} on collected/test"]["eval_id"])
+            for which in ("pretrain", "finetune")
+        }
         # Human-test scenes are split apart from the structured split: how many did pretraining see?
         unseen = {}
         for which in ("pretrain", "finetune"):
@@ -146,7 +144,7 @@ def main(argv: list[str] | None = None) -> dict:
         ).fetchone()[0]
     train = sizes.get("train_simulated", 0) + sizes.get("train_human", 0)
     test = sizes.get("test_simulated", 0) + sizes.get("test_human", 0)
-    before, after = groups["pretrain"]["all"]["success"], groups["finetune"]["all"]["success"]
+    before, after = (groups[which]["all"]["success"]["pct"] for which in ("pretrain", "finetune"))
     out = {
         "benchmark": "finetune",
         "settings": vars(args) | {"out": str(args.out)},
@@ -155,6 +153,7 @@ def main(argv: list[str] | None = None) -> dict:
         "answers": answers,
         "approved_instructions": sizes,
         "runs": runs,
+        "parent": result.pretrain_run,
         "human_test": {"not_finetuned": groups["pretrain"], "finetuned": groups["finetune"]},
         "difference_points": round(after - before, 2),
         "human_test_on_pretraining_scenes": round(float(seen_share or 0.0), 3),
@@ -167,6 +166,27 @@ def main(argv: list[str] | None = None) -> dict:
         "report": str(result.report),
     }
     print(json.dumps(out, indent=1))
+    return out
+
+
+METRICS = ("success", "top1", "placeable")
+
+
+def metric_groups(con, eval_id: str) -> dict[str, dict]:
+    """One evaluation's overall, category and cell groups: each metric's mean, spread over
+    repeats and 95% bootstrap interval over tasks, in percent."""
+    columns = ", ".join(f"{m}, {m}_std, {m}_ci_low, {m}_ci_high" for m in METRICS)
+    rows = con.execute(
+        f"SELECT group_name, n_examples, {columns} FROM evaluation_metrics WHERE eval_id = ? "
+        "AND group_kind IN ('overall', 'category', 'cell')",
+        [eval_id],
+    ).fetchall()
+    out = {}
+    for name, n, *values in rows:
+        out[name] = {"n": int(n)}
+        for i, metric in enumerate(METRICS):
+            mean, std, low, high = (round(100 * v, 1) for v in values[4 * i : 4 * i + 4])
+            out[name][metric] = {"pct": mean, "std": std, "ci95": [low, high]}
     return out
 
 

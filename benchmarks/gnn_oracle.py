@@ -31,16 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from paragon.batches import between_targets, factor_targets, reference_targets  # noqa: E402
 from paragon.configuration_paragon import ParagonConfig  # noqa: E402
-from paragon.data import (  # noqa: E402
-    DataSelection,
-    Example,
-    between_targets,
-    denormalise,
-    factor_targets,
-    load_selection,
-    reference_targets,
-)
+from paragon.data import DataSelection, Example, denormalise, load_selection  # noqa: E402
 from paragon.evaluation import summarise  # noqa: E402
 from paragon.factors import BETWEEN  # noqa: E402
 from paragon.gnn import ParticleGNN  # noqa: E402

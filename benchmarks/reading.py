@@ -51,9 +51,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from paragon.batches import collate  # noqa: E402
 from paragon.cache import Encoders, attach_features  # noqa: E402
 from paragon.checkpoint import Checkpoint, load_checkpoint, resolve_checkpoint  # noqa: E402
-from paragon.data import DataSelection, Example, collate, load_selection  # noqa: E402
+from paragon.data import DataSelection, Example, load_selection  # noqa: E402
 from paragon.evaluation import category_of, predict_examples, score  # noqa: E402
 from paragon.recipe import inference_overrides  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402

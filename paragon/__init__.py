@@ -8,13 +8,20 @@ as well as from ``paragon-data``. The names below are its public API: the data s
 Reading order for a newcomer: ``configuration_paragon`` (every setting, the shipped model as
 the defaults), ``parsing`` and ``encoders`` (the inputs), the model's parts ``soft_parsing``,
 ``grounding``, ``factors`` and ``gnn`` (with ``layers``, the blocks they share) and
-``modeling_paragon`` (the model that composes them), ``losses``, ``data`` (examples and
-batches), then training: ``recipe``, ``checkpoint``, ``runs`` and ``training`` (the loop), and
+``modeling_paragon`` (the model that composes them), ``losses``, ``data`` (examples) and
+``batches``, then training: ``recipe``, ``checkpoint``, ``runs`` and ``training`` (the loop), and
 last ``evaluation`` and ``predict``.
 """
 
 from paragon.cache import Encoders
-from paragon.checkpoint import Checkpoint, load_checkpoint, resolve_checkpoint, workspace_path
+from paragon.checkpoint import (
+    PRETRAINED,
+    Checkpoint,
+    export_weights,
+    load_checkpoint,
+    resolve_checkpoint,
+    workspace_path,
+)
 from paragon.configuration_paragon import ParagonConfig
 from paragon.data import DataSelection, load_tasks, read_image
 from paragon.evaluation import bootstrap_interval, evaluate, placements_for
@@ -25,6 +32,7 @@ from paragon.recipe import Recipe, inference_overrides, load_recipe
 from paragon.training import train
 
 __all__ = [
+    "PRETRAINED",
     "Checkpoint",
     "DataSelection",
     "Encoders",
@@ -34,6 +42,7 @@ __all__ = [
     "bootstrap_interval",
     "draw_particles",
     "evaluate",
+    "export_weights",
     "finetune",
     "finished_run",
     "inference_overrides",

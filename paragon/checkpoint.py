@@ -5,6 +5,13 @@ model's ``model_state`` and ``model_config``, the resolved ``recipe``, ``encoder
 ``data_selection``, ``run_id``, ``step``, the optimiser state and the losses, so that a run can
 be resumed and a model rebuilt from the file alone (docs/training.md, "Runs, checkpoints and
 resumption"). Files are written atomically (a temporary file, then a rename).
+
+The package ships one checkpoint, the shipped recipe trained on 20K+ generated tasks
+(``paragon/pretrained/``, its model card beside it): the name ``pretrained`` means it wherever a
+checkpoint is asked for (``finetune --from pretrained``, ``evaluate -c pretrained``), and a
+workspace records it by that name, so run ids and lineage do not depend on where the package is
+installed. ``export_weights`` writes such a file from any checkpoint: the weights and what made
+them, without the optimiser's state.
 """
 
 from __future__ import annotations
@@ -21,6 +28,10 @@ from paragon.recipe import check_inference_fields
 from paragon_data.model_interface import Workspace, WorkspaceError
 
 CHECKPOINT_FORMAT = "paragon-checkpoint/1"
+PRETRAINED = "pretrained"  # the name of the shipped checkpoint
+PRETRAINED_PATH = Path(__file__).resolve().parent / "pretrained" / "paragon-pretrain.pt"
+# What a checkpoint holds only to resume its run: left out of exported weights.
+RESUME_ONLY = ("optimizer_state", "train_state", "best_val", "bad_evals")
 # Parameters (by name prefix) a fine-tuning recipe may add to a parent that lacks them: each is
 # the identity when new, so the child starts out computing exactly the parent's function.
 ADDABLE_PARTS = ("relation_adapter.", "grounding.position.", "parser.mpnn.words.")
@@ -49,8 +60,13 @@ def torch_load(path: Path, device: str | torch.device = "cpu") -> dict[str, Any]
 def resolve_checkpoint(workspace: Workspace, spec: str | Path) -> Path:
     """A checkpoint file from a path, a run folder, or a run id (``RUN``, ``RUN/best``, ``RUN/last``).
 
-    A run or its folder means its ``best.pt`` when it validated, else its latest step.
+    A run or its folder means its ``best.pt`` when it validated, else its latest step;
+    ``pretrained`` means the shipped checkpoint (``PRETRAINED_PATH``).
     """
+    if str(spec) == PRETRAINED:
+        if not PRETRAINED_PATH.is_file():
+            raise ValueError(f"the shipped checkpoint is missing from this install ({PRETRAINED_PATH})")
+        return PRETRAINED_PATH
     spec_path = Path(spec)
     candidates = [spec_path, workspace.root / spec_path, workspace.root / "checkpoints" / spec_path]
     which = None
@@ -132,8 +148,24 @@ def load_parent(model: torch.nn.Module, state: Mapping[str, torch.Tensor], paren
         )
 
 
+def export_weights(source: Path, target: Path, run_id: str) -> dict[str, Any]:
+    """Write ``source``'s weights and what made them to ``target`` (atomically), named ``run_id``,
+    without the state that only resumes a run; returns what was written."""
+    state = torch_load(source)
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{source} is not a paragon checkpoint (format {state.get('format')!r})")
+    exported = {k: v for k, v in state.items() if k not in RESUME_ONLY}
+    exported.update(run_id=run_id, exported_from={"run_id": state["run_id"], "step": state["step"]})
+    target.parent.mkdir(parents=True, exist_ok=True)
+    write_checkpoint(exported, target, best=False)
+    return exported
+
+
 def workspace_path(workspace: Workspace, path: Path) -> str:
-    """``path`` relative to the workspace when inside it (as stored in the database), else absolute."""
+    """``path`` relative to the workspace when inside it (as stored in the database), else
+    absolute; the shipped checkpoint by its name, ``pretrained``."""
+    if Path(path).resolve() == PRETRAINED_PATH:
+        return PRETRAINED
     try:
         return workspace.relative(path)
     except WorkspaceError:

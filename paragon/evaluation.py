@@ -48,12 +48,12 @@ import pandas as pd
 import pyarrow as pa
 import torch
 
+from paragon.batches import collate
 from paragon.cache import Encoders, attach_features
 from paragon.checkpoint import Checkpoint, load_checkpoint, resolve_checkpoint, workspace_path
 from paragon.data import (
     DataSelection,
     Example,
-    collate,
     count_instructions,
     denormalise,
     examples_for,

@@ -25,11 +25,12 @@ without training; an interrupted one continues with ``resume=True``.
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from paragon.checkpoint import resolve_checkpoint, workspace_path
+from paragon.checkpoint import PRETRAINED, PRETRAINED_PATH, resolve_checkpoint, torch_load, workspace_path
 from paragon.data import count_instructions
 from paragon.recipe import Recipe, load_recipe
 from paragon.training import TrainResult, train
@@ -194,6 +195,7 @@ def lineage(workspace: Workspace, run_id: str) -> list[dict[str, Any]]:
                 [current],
             ).fetchone()
             if row is None:
+                chain += [shipped_run()] if current == PRETRAINED else []
                 break
             chain.append(
                 dict(zip(("run_id", "kind", "parent_checkpoint", "data_selection", "last_step", "status"), row))
@@ -202,8 +204,24 @@ def lineage(workspace: Workspace, run_id: str) -> list[dict[str, Any]]:
     return chain
 
 
+def shipped_run() -> dict[str, Any]:
+    """The shipped checkpoint as a lineage entry: where its run came from, from the file itself."""
+    state = torch_load(PRETRAINED_PATH)
+    return {
+        "run_id": PRETRAINED,
+        "kind": "shipped",
+        "parent_checkpoint": None,
+        "data_selection": json.dumps(state["data_selection"]),
+        "last_step": state["step"],
+        "status": f"shipped (run {state['exported_from']['run_id']})",
+    }
+
+
 def run_of_checkpoint(con: Any, checkpoint: str) -> str | None:
-    """The training run a workspace-relative checkpoint path belongs to (its folder under checkpoints/)."""
+    """The training run a workspace-relative checkpoint path belongs to (its folder under
+    checkpoints/); the shipped checkpoint is its own run, ``pretrained``."""
+    if checkpoint == PRETRAINED:
+        return PRETRAINED
     row = con.execute("SELECT run_id FROM checkpoints WHERE path = ? LIMIT 1", [checkpoint]).fetchone()
     if row:
         return row[0]

@@ -125,7 +125,7 @@ def phrase_loss(output: ParagonOutput, batch: dict[str, Tensor], assign: Tensor)
 def factor_bce(factor_logits: Tensor, labels: Tensor, mask: Tensor, assign: Tensor) -> Tensor:
     r""":math:`\mathcal{J}_\text{factor}`: the relation factor of each matched slot, at its
     reference's sampled points, against whether the reference's relation holds there (binary
-    cross-entropy; ``paragon.data.factor_targets``). It teaches the factor the relations'
+    cross-entropy; ``paragon.batches.factor_targets``). It teaches the factor the relations'
     geometry directly instead of through the particle weights alone (docs/model.md, "Relation
     factor").
 
@@ -143,7 +143,7 @@ def factor_bce(factor_logits: Tensor, labels: Tensor, mask: Tensor, assign: Tens
 def between_bce(between_logits: Tensor, labels: Tensor, mask: Tensor) -> Tensor:
     r""":math:`\mathcal{J}_\text{between}`: the between factor at each "between" clause's sampled
     points, against whether the point lies between the clause's two objects (binary
-    cross-entropy; ``paragon.data.between_targets``). The factor reads geometry only, so no slot
+    cross-entropy; ``paragon.batches.between_targets``). The factor reads geometry only, so no slot
     matching is needed; the relation head decides which slots it joins (docs/model.md, "Between
     factor").
 

@@ -7,7 +7,7 @@ again here in the parsed text, so the phrase supervision term (``paragon.losses.
 docs/model.md, "Phrase supervision") can tell the slot matched to a reference which words are
 its object phrase and which its relation phrase.
 
-Per reference r (in ``paragon.data.reference_targets``' order: clause by clause, candidates in
+Per reference r (in ``paragon.batches.reference_targets``' order: clause by clause, candidates in
 order):
 
 - its object words: the tokens of the first occurrence of its description, singular or plural,

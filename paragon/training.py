@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from paragon.averaging import WeightAverage
+from paragon.batches import collate
 from paragon.cache import Encoders, attach_features
 from paragon.checkpoint import (
     CHECKPOINT_FORMAT,
@@ -43,7 +44,7 @@ from paragon.checkpoint import (
     write_checkpoint,
 )
 from paragon.configuration_paragon import ParagonConfig
-from paragon.data import DataSelection, Example, collate, load_selection
+from paragon.data import DataSelection, Example, load_selection
 from paragon.distributed import Distributed, device_for
 from paragon.initialisation import initial_model
 from paragon.losses import paragon_loss

@@ -9,12 +9,15 @@ The defaults (``DemoConfig``) fit a 2-core machine in a few minutes: 300 small s
 one HIT batch over half of the structured train tasks with three simulated workers per HIT, a
 verification round over the instructions QC kept (``make-hits --kind verify``: each placed by two
 simulated verifiers from the words and the before image, ingested and scored, then QC again, so
-the report has its human-ceiling row and the cost of verifying stands beside the batch's), a
-small model (16 particles, 4 GNN iterations) pretrained briefly on the templated instructions of
-the other scenes (the pretraining recipe leaves HIT scenes out) and fine-tuned on the
-simulated crowd's approved instructions (people and the simulated crowd: ``source = 'collected'``,
-since a demo has no people), both checkpoints evaluated on the structured test and on the human
-test split. The numbers of so short a run say that the loop works, not how good the model is.
+the report has its human-ceiling row and the cost of verifying stands beside the batch's), the
+shipped checkpoint (``pretrained``: the shipped recipe trained on 20K+ generated tasks, its model
+card in ``paragon/pretrained/``) fine-tuned on the simulated crowd's approved instructions
+(people and the simulated crowd: ``source = 'collected'``, since a demo has no people), and both
+checkpoints evaluated on the structured test and on the human test split. With ``pretrained``
+empty (``demo --pretrain``) the train stage instead pretrains a small model (``DEMO_MODEL``: 16
+particles, 4 GNN iterations, smaller encoders) briefly on the templated instructions of the
+other scenes (the pretraining recipe leaves HIT scenes out); the numbers of so short a run say
+that the loop works, not how good the model is.
 
 **Re-running is safe**: generation resumes its run, an existing batch and its results are reused,
 ingest is idempotent, QC is re-run, the split is frozen, a finished training or fine-tuning run is
@@ -33,7 +36,7 @@ from typing import Any, Callable
 
 from paragon_data.workspace import Workspace, atomic_write_text, init_workspace
 
-#: The small model of the demo: ``[model]`` overrides of ParagonConfig on top of the shipped
+#: The small model ``demo --pretrain`` trains: ``[model]`` overrides of ParagonConfig on top of the shipped
 #: pretrain recipe (a step of 32 examples takes about 0.2 s on one core; the recipe's own model
 #: about 0.5 s). The GNN's sizes are the recipe's; the encoders and the parser are smaller.
 DEMO_MODEL: dict[str, Any] = {
@@ -62,6 +65,7 @@ class DemoConfig:
     bad_fraction: float = 0.2
     test_size: int = 2000  # capped by split's max_test_fraction (0.3) on small data
     val_fraction: float = 0.15
+    pretrained: str = "pretrained"  # the checkpoint to fine-tune; "": pretrain ``model`` here first
     pretrain_steps: int = 400
     finetune_steps: int = 200
     batch_size: int = 32
@@ -402,8 +406,13 @@ def _encoders(state: dict[str, Any], model_config: Any) -> Any:
 
 
 def _train(ws: Workspace, config: DemoConfig, state: dict[str, Any], progress: bool, console: Any) -> tuple[str, bool]:
-    from paragon import finished_run, load_recipe, resolve_checkpoint, train
+    from paragon import finished_run, load_checkpoint, load_recipe, resolve_checkpoint, train
 
+    if config.pretrained:
+        state["pretrain_ckpt"] = resolve_checkpoint(ws, config.pretrained)
+        shipped = load_checkpoint(state["pretrain_ckpt"])
+        state["pretrain_run"] = shipped.run_id
+        return f"starts from the checkpoint {config.pretrained} (run {shipped.run_id}, step {shipped.step})", True
     recipe = load_recipe(config.pretrain_recipe, config.pretrain_overrides()).with_overrides(
         max_steps=config.pretrain_steps
     )

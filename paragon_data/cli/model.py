@@ -1,4 +1,4 @@
-"""``paragon-data train``, ``evaluate`` and ``predict``: the ParaGon model on a workspace."""
+"""``paragon-data train``, ``evaluate``, ``predict`` and ``export-weights``: the ParaGon model on a workspace."""
 
 from __future__ import annotations
 
@@ -262,3 +262,41 @@ def predict(
             console.print(f"  slot {n}: object {top(obj)}, relation {top(rel)}", highlight=False)
     if result.image is not None:
         console.print(f"image {result.image}")
+
+
+def export_weights(
+    workspace: WorkspaceOption = Path("."),
+    ckpt: Annotated[str, typer.Option("--ckpt", "-c", help="Checkpoint: a .pt file, a run folder or a run id.")] = ...,  # type: ignore[assignment]
+    out: Annotated[Path, typer.Option("--out", "-o", help="The .pt file to write.")] = ...,  # type: ignore[assignment]
+    name: Annotated[str, typer.Option(help="The run id the exported checkpoint carries.")] = "pretrained",
+    as_json: JsonOption = False,
+) -> None:
+    """Write a checkpoint's weights and what made them (recipe, config, data, step) without the
+    optimiser's state: the file to share, or to ship as ``paragon/pretrained/paragon-pretrain.pt``.
+
+    \b
+    Example: paragon-data export-weights -w ws --ckpt quality-main --out paragon/pretrained/paragon-pretrain.pt
+    """
+    from paragon import export_weights as run_export
+    from paragon import resolve_checkpoint
+
+    ws = load_workspace(workspace)
+    with user_errors():
+        if out.suffix != ".pt":
+            raise ValueError(f"--out {out}: expected a .pt file")
+        source = resolve_checkpoint(ws, ckpt)
+        state = run_export(source, out, name)
+    summary = {
+        "source": str(source),
+        "out": str(out),
+        "run_id": state["run_id"],
+        "exported_from": state["exported_from"],
+        "bytes": out.stat().st_size,
+    }
+    if as_json:
+        print_json(summary)
+        return
+    console.print(
+        f"wrote {escape(str(out))} ({summary['bytes'] / 1e6:.1f} MB): run {escape(state['exported_from']['run_id'])} "
+        f"at step {state['exported_from']['step']}, named {escape(name)}"
+    )

@@ -157,7 +157,15 @@ def demo(
         "paragon-demo"
     ),
     scenes: Annotated[Optional[int], typer.Option(min=10, help="Scenes to generate (default 300).")] = None,
-    pretrain_steps: Annotated[Optional[int], typer.Option(min=1, help="Pretraining steps (default 400).")] = None,
+    pretrain: Annotated[
+        bool,
+        typer.Option(
+            "--pretrain", help="Pretrain a small model on the workspace instead of fine-tuning the shipped checkpoint."
+        ),
+    ] = False,
+    pretrain_steps: Annotated[
+        Optional[int], typer.Option(min=1, help="Pretraining steps with --pretrain (default 400).")
+    ] = None,
     finetune_steps: Annotated[
         Optional[int], typer.Option(min=1, help="Fine-tuning steps at most (default 200).")
     ] = None,
@@ -170,8 +178,9 @@ def demo(
     seed: Annotated[Optional[int], typer.Option(help="Seed of every stage (default 0).")] = None,
     progress: Annotated[bool, typer.Option(help="Show the training progress bars.")] = True,
 ) -> None:
-    """The whole loop with embedded defaults: generate, HITs, simulated crowd, ingest, QC, split, train,
-    fine-tune, evaluate, report. Re-running resumes.
+    """The whole loop with embedded defaults: generate, HITs, simulated crowd, ingest, QC, verification
+    round, split, fine-tune the shipped checkpoint (or --pretrain a small model first), evaluate, report.
+    Re-running resumes.
 
     \b
     Example: paragon-data demo --out paragon-demo
@@ -191,6 +200,10 @@ def demo(
             "threads": threads,
             "seed": seed,
         }
+        if pretrain:
+            changes["pretrained"] = ""
+        elif pretrain_steps is not None:
+            raise ValueError("--pretrain-steps sets the steps of --pretrain: pass both, or neither")
         if size:
             width, _, height = size.lower().partition("x")
             if not (width.isdigit() and height.isdigit()):

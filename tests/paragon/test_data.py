@@ -9,20 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from paragon.batches import FACTOR_RADIUS, OBSERVED_KEYS, between_targets, collate, factor_targets
 from paragon.cache import Encoders, FeatureCache, attach_features, content_key
 from paragon.configuration_paragon import ParagonConfig
-from paragon.data import (
-    FACTOR_RADIUS,
-    OBSERVED_KEYS,
-    DataSelection,
-    between_targets,
-    collate,
-    denormalise,
-    factor_targets,
-    load_examples,
-    load_selection,
-    normalise,
-)
+from paragon.data import DataSelection, denormalise, load_examples, load_selection, normalise
 from paragon.encoders import CLIPTextEncoder, tiny_random_clip
 from paragon_data.programs import Program
 from paragon_data.relations import RELATIONS, arity, between_margin, pair_margin

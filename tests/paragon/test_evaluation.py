@@ -13,10 +13,11 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from paragon.batches import OBSERVED_KEYS, collate
 from paragon.cache import Encoders, attach_features
 from paragon.checkpoint import load_checkpoint, resolve_checkpoint
 from paragon.configuration_paragon import INFERENCE_FIELDS
-from paragon.data import OBSERVED_KEYS, DataSelection, collate, examples_for, load_examples
+from paragon.data import DataSelection, examples_for, load_examples
 from paragon.evaluation import (
     BOOTSTRAP,
     CONFIDENCE,

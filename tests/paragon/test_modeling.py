@@ -464,7 +464,7 @@ def test_the_relation_factor_is_a_gated_log_indicator_that_only_reweighs():
 
 def test_the_relation_factor_learns_a_relations_shape_from_the_relation_module():
     """Trained on points labelled by ``pair_margin``, the factor tells "left of" from the rest
-    on points it never saw (the geometry ``paragon.data.factor_targets`` teaches)."""
+    on points it never saw (the geometry ``paragon.batches.factor_targets`` teaches)."""
     torch.manual_seed(0)
     frame, half = Frame(right=(1.0, 0.0), away=(0.0, 1.0)), 0.35  # metres per normalised unit
 

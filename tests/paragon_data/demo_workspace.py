@@ -2,7 +2,7 @@
 
 ``paragon_data.demo.run_demo`` with tiny sizes (30 scenes at 160x120, a tiny random CLIP text
 encoder and a tiny model, a few steps) makes a workspace holding everything the report reads:
-a simulated HIT batch, QC, the human split, a pretraining run, a fine-tuned run, evaluations of
+a simulated HIT batch, QC, the human split, a pretraining run (``demo --pretrain``), a fine-tuned run, evaluations of
 both on the structured and the human test, and the report. Tests that change the workspace copy
 it first (``copy_demo``).
 """
@@ -22,6 +22,7 @@ _made: dict[str, tuple[DemoResult, float]] = {}
 
 def tiny_demo_config(clip: Path) -> DemoConfig:
     return DemoConfig(
+        pretrained="",  # its own tiny model, pretrained here (the shipped one: test_demo's CLI twin)
         scenes=30,
         width=160,
         height=120,

@@ -9,6 +9,7 @@ from typer.testing import CliRunner
 
 from paragon_data.cli import app
 from paragon_data.demo import STAGES, DemoConfig, run_demo
+from paragon_data.workspace import open_workspace
 from tests.paragon_data.demo_workspace import demo_run, tiny_demo_config
 
 pytestmark = pytest.mark.slow
@@ -44,8 +45,6 @@ def test_tiny_demo_runs_every_stage_and_writes_the_report(tmp_path_factory: pyte
 
 
 def result_ws(result):
-    from paragon_data.workspace import open_workspace
-
     return open_workspace(result.workspace)
 
 
@@ -81,3 +80,29 @@ def test_demo_config_is_validated_and_the_cli_documents_it() -> None:
     assert result.exit_code == 0 and "--out" in result.output and "resumes" in result.output
     bad = CliRunner().invoke(app, ["demo", "--size", "big"])
     assert bad.exit_code == 2 and "WIDTHxHEIGHT" in bad.output
+
+
+def test_the_demo_fine_tunes_the_shipped_checkpoint_through_the_cli(tmp_path) -> None:
+    """The README's demo as shipped, at a small size: no pretraining here, the shipped checkpoint
+    fine-tuned and both evaluated and compared in the report."""
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--scenes", "40", "--size", "160x120", "--finetune-steps", "4"]
+    result = CliRunner().invoke(app, [*args, "--repeats", "1", "--processes", "1", "--no-progress"])
+    assert result.exit_code == 0, result.output
+    assert "starts from the checkpoint pretrained" in result.output
+    record = json.loads((out / "demo.json").read_text())
+    assert record["pretrain_run"] == "pretrained" and record["config"]["pretrained"] == "pretrained"
+    with open_workspace(out / "ws").connect(read_only=True) as con:
+        runs = con.execute("SELECT run_id, kind, parent_checkpoint FROM training_runs").fetchall()
+        evaluated = {r[0] for r in con.execute("SELECT DISTINCT checkpoint FROM evaluation_runs").fetchall()}
+    assert runs == [(record["finetune_run"], "finetune", "pretrained")], "nothing is pretrained in the workspace"
+    assert "pretrained" in evaluated
+    report = json.loads((out / "report.json").read_text())
+    shipped = {ev["eval_id"] for ev in report["evaluations"] if ev["run_id"] == "pretrained"}
+    compared = {c["parent_eval"] for c in report["finetune_vs_not"]}
+    assert shipped and compared <= shipped and compared, "the report compares the fine-tuned model with the shipped one"
+
+
+def test_pretrain_steps_without_pretrain_is_refused() -> None:
+    bad = CliRunner().invoke(app, ["demo", "--pretrain-steps", "10"])
+    assert bad.exit_code != 0 and "--pretrain" in bad.output
