@@ -73,9 +73,7 @@ def data_facts(workspace: Path) -> dict:
     }
 
 
-def cell_row(name: str, cell: dict | None) -> str:
-    if cell is None:
-        return f"| {name} | | | | |"
+def cell_row(name: str, cell: dict) -> str:
     parts = [f"{cell[m]['pct']:.1f} [{cell[m]['ci95'][0]:.1f}, {cell[m]['ci95'][1]:.1f}]" for m in ("success", "top1")]
     parts.append(f"{cell['placeable']['pct']:.1f}")
     return f"| {name} | {cell['n']} | " + " | ".join(parts) + " |"
@@ -84,10 +82,11 @@ def cell_row(name: str, cell: dict | None) -> str:
 def figures_table(split: dict, with_paper: bool) -> list[str]:
     lines = ["| group | tasks | success [95% CI] | top1 [95% CI] | placeable |", "|---|---|---|---|---|"]
     lines.append(cell_row("overall", split["overall"]["all"]))
-    for cell in CELLS:
+    for cell in (c for c in CELLS if c in split["cell"]):
         label = f"{cell} (paper {PAPER[cell]})" if with_paper and cell in PAPER else cell
-        lines.append(cell_row(label, split["cell"].get(cell)))
-    lines.append(cell_row("held-out colours", split.get("colours", {}).get("held-out")))
+        lines.append(cell_row(label, split["cell"][cell]))
+    if "held-out" in split.get("colours", {}):
+        lines.append(cell_row("held-out colours", split["colours"]["held-out"]))
     return lines
 
 
@@ -130,13 +129,14 @@ def model_card(state: dict, quality: dict, data: dict, size_bytes: int) -> str:
         "",
         *figures_table(run["test"], with_paper=True),
         "",
-        "Validation:",
+        "Validation (no comp\\* tasks or held-out colours: the generator keeps both for the test split):",
         "",
         *figures_table(run["val"], with_paper=False),
         "",
     ]
     if curve:
-        lines += [f"Learning curve (val `success`, one repeat): {curve}.", ""]
+        limit = quality.get("curve_limit") or "all"
+        lines += [f"Learning curve (`success` on {limit} val tasks, one repeat): {curve}.", ""]
     lines += [
         "## Limits",
         "- Templated instructions only: people's words need fine-tuning (`finetune --recipe human`).",

@@ -3,7 +3,7 @@
     python benchmarks/quality.py --workspace WS [--designs main,no-soft-parsing] [--minutes 45]
                                  [--steps 5000] [--recipe pretrain] [--repeats 5] [--eval-limit 0]
                                  [--curve] [--at-step S] [--prefix quality] [--out quality.json]
-                                 [--evaluate-only] [--set model.KEY=VALUE ...]
+                                 [--train-only | --evaluate-only] [--set model.KEY=VALUE ...]
 
 ``WS`` is a generated workspace of at least 20K structured tasks, from a seed never used in
 development (``paragon-data generate -w WS --scenes 32000 --processes 2 --seed S --width 320
@@ -20,7 +20,8 @@ development (``paragon-data generate -w WS --scenes 32000 --processes 2 --seed S
 3. evaluates each run's last checkpoint (or its step ``--at-step`` checkpoint, to compare runs
    that stopped at different steps at the same point of the one schedule) on the structured val
    and test splits, ``--repeats`` seeded forward passes each, one thread per process, with
-   ``--set``'s inference settings when given; ``--evaluate-only`` skips 1 and 2;
+   ``--set``'s inference settings when given; ``--evaluate-only`` skips 1 and 2, ``--train-only``
+   stops after 2;
 4. with ``--curve``, evaluates every step checkpoint of each run on val (one repeat): the
    learning curve, success against training steps and minutes.
 
@@ -207,12 +208,15 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--prefix", default="quality", help="run ids PREFIX-DESIGN")
     parser.add_argument("--evaluate-only", action="store_true", help="evaluate the PREFIX runs, do not train")
+    parser.add_argument("--train-only", action="store_true", help="train, and evaluate later with --evaluate-only")
     parser.add_argument("--set", action="append", default=[], help="an inference setting, model.KEY=VALUE")
     args = parser.parse_args()
     args.designs = [d.strip() for d in args.designs.split(",") if d.strip()]
     unknown = sorted(set(args.designs) - set(DESIGNS))
     if unknown or not args.designs:
         parser.error(f"--designs: unknown {unknown or 'none given'}; choose from {', '.join(DESIGNS)}")
+    if args.train_only and args.evaluate_only:
+        parser.error("--train-only and --evaluate-only exclude each other")
     return args
 
 
@@ -221,7 +225,7 @@ def main() -> None:
     workspace = args.workspace.resolve()
     inference = inference_overrides(args.set)
     result: dict = {"recipe": args.recipe, "minutes": args.minutes, "steps_planned": args.steps, "runs": {}}
-    result["inference"], result["at_step"] = inference, args.at_step
+    result["inference"], result["at_step"], result["curve_limit"] = inference, args.at_step, args.curve_limit
     with open_workspace(workspace).connect(read_only=True) as con:
         result["tasks"] = dict(con.execute("SELECT split, count(*) FROM tasks GROUP BY 1").fetchall())
     names = [f"{args.prefix}-{design}" for design in args.designs]
@@ -229,6 +233,10 @@ def main() -> None:
     if not args.evaluate_only:
         result["feature_cache"] = fill_feature_cache(workspace, args.recipe)
         trained = train_side_by_side(workspace, args, result["feature_cache"]["train_examples"])
+    if args.train_only:
+        result["runs"] = {name: {**run_facts(workspace, name), **trained[name]} for name in names}
+        report(result, args.out)
+        return
     keys = [(name, split) for name in names for split in SPLITS]
     ckpts = {name: checkpoint_of(workspace, name, args.at_step) for name in names}
     jobs = [(workspace, ckpts[name], split, args.eval_limit, args.repeats, inference) for name, split in keys]
@@ -241,10 +249,15 @@ def main() -> None:
             result["runs"][name]["curve"] = curves[name]
     for (name, split), evaluation in zip(keys, evaluations):
         result["runs"][name][split] = {"checkpoint": ckpts[name], **evaluation}
+    report(result, args.out)
+
+
+def report(result: dict, out: Path | None) -> None:
+    """Print the result as JSON, and write it to ``out`` when given."""
     text = json.dumps(result, indent=2)
     print(text)
-    if args.out:
-        args.out.write_text(text + "\n", encoding="utf-8")
+    if out:
+        out.write_text(text + "\n", encoding="utf-8")
 
 
 if __name__ == "__main__":

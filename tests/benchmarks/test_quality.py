@@ -51,3 +51,11 @@ def test_a_design_unknown_to_the_benchmark_is_refused(monkeypatch, capsys) -> No
         quality.parse_args()
     assert exit.value.code == 2
     assert "no-such" in capsys.readouterr().err
+
+
+def test_train_only_and_evaluate_only_exclude_each_other(monkeypatch, capsys) -> None:
+    quality = load_quality()
+    monkeypatch.setattr("sys.argv", ["quality.py", "--workspace", "ws", "--train-only", "--evaluate-only"])
+    with pytest.raises(SystemExit) as exit:
+        quality.parse_args()
+    assert exit.value.code == 2 and "exclude" in capsys.readouterr().err

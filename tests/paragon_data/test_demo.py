@@ -7,6 +7,7 @@ import json
 import pytest
 from typer.testing import CliRunner
 
+from paragon.finetune import lineage
 from paragon_data.cli import app
 from paragon_data.demo import STAGES, DemoConfig, run_demo
 from paragon_data.workspace import open_workspace
@@ -97,6 +98,9 @@ def test_the_demo_fine_tunes_the_shipped_checkpoint_through_the_cli(tmp_path) ->
         evaluated = {r[0] for r in con.execute("SELECT DISTINCT checkpoint FROM evaluation_runs").fetchall()}
     assert runs == [(record["finetune_run"], "finetune", "pretrained")], "nothing is pretrained in the workspace"
     assert "pretrained" in evaluated
+    chain = lineage(open_workspace(out / "ws"), record["finetune_run"])
+    ancestry = [(r["run_id"], r["kind"]) for r in chain]
+    assert ancestry == [(record["finetune_run"], "finetune"), ("pretrained", "shipped")]
     report = json.loads((out / "report.json").read_text())
     shipped = {ev["eval_id"] for ev in report["evaluations"] if ev["run_id"] == "pretrained"}
     compared = {c["parent_eval"] for c in report["finetune_vs_not"]}
