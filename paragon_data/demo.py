@@ -410,9 +410,11 @@ def _train(ws: Workspace, config: DemoConfig, state: dict[str, Any], progress: b
 
     if config.pretrained:
         state["pretrain_ckpt"] = resolve_checkpoint(ws, config.pretrained)
-        shipped = load_checkpoint(state["pretrain_ckpt"])
-        state["pretrain_run"] = shipped.run_id
-        return f"starts from the checkpoint {config.pretrained} (run {shipped.run_id}, step {shipped.step})", True
+        parent = load_checkpoint(state["pretrain_ckpt"])
+        state["pretrain_run"] = parent.run_id
+        made_by = parent.state.get("exported_from", {"run_id": parent.run_id, "step": parent.step})
+        made = f"run {made_by['run_id']}, step {made_by['step']}"
+        return f"starts from the checkpoint {config.pretrained} ({made})", False
     recipe = load_recipe(config.pretrain_recipe, config.pretrain_overrides()).with_overrides(
         max_steps=config.pretrain_steps
     )
