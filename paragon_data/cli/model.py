@@ -53,6 +53,10 @@ def train(
         typer.Option("--set", help="Override any recipe value: section.key=value (e.g. model.num_particles=16)."),
     ] = None,
     run_name: Annotated[Optional[str], typer.Option(help="Name the run instead of <recipe>-<hash>.")] = None,
+    from_: Annotated[
+        Optional[str],
+        typer.Option("--from", help="Start from a checkpoint's weights and config (e.g. pretrained), not afresh."),
+    ] = None,
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
     as_json: JsonOption = False,
 ) -> None:
@@ -60,6 +64,7 @@ def train(
 
     \b
     Example: paragon-data train -w ws --recipe pretrain --max-steps 300
+    Go on from the shipped checkpoint on your own scenes: paragon-data train -w ws --from pretrained
     """
     from paragon import load_recipe
     from paragon import train as run_training
@@ -70,7 +75,9 @@ def train(
         resolved = load_recipe(recipe, set_ or []).with_overrides(
             max_steps=max_steps, device=device, batch_size=batch_size, seed=seed
         )
-        result = run_training(ws, resolved, resume=resume, run_name=run_name, progress=progress, console=err_console)
+        result = run_training(
+            ws, resolved, resume=resume, parent=from_, run_name=run_name, progress=progress, console=err_console
+        )
     if int(os.environ.get("RANK", "0")) != 0:
         return
     if as_json:

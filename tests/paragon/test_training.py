@@ -229,3 +229,23 @@ def test_training_leaves_torchs_global_random_state_as_it_was(ws: Workspace, cli
     before = torch.get_rng_state()
     train(ws, tiny_recipe(clip, name="noglobal", max_steps=1), progress=False)
     assert torch.equal(torch.get_rng_state(), before)
+
+
+def test_train_from_the_shipped_checkpoint_through_the_cli(ws: Workspace) -> None:
+    """``train --from pretrained`` starts from the shipped weights (a step of a vanishing
+    learning rate leaves them as they were) and records the parent by name."""
+    from typer.testing import CliRunner
+
+    from paragon_data.cli import app
+
+    args = ["train", "-w", str(ws.root), "--from", "pretrained", "--max-steps", "1", "--batch-size", "4"]
+    args += ["--set", "train.lr=1e-12", "--set", "train.warmup_steps=0", "--run-name", "from-shipped", "--no-progress"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    with ws.connect(read_only=True) as con:
+        parent = con.execute("SELECT parent_checkpoint FROM training_runs WHERE run_id = 'from-shipped'").fetchone()
+    assert parent == ("pretrained",)
+    shipped = load_checkpoint(resolve_checkpoint(ws, "pretrained")).model.state_dict()
+    trained = load_checkpoint(resolve_checkpoint(ws, "from-shipped/last")).model.state_dict()
+    assert shipped.keys() == trained.keys()
+    assert all(torch.allclose(shipped[k].float(), trained[k].float(), atol=1e-9) for k in shipped)
