@@ -123,25 +123,9 @@ def main(argv: list[str] | None = None) -> dict:
             which: metric_groups(con, result.evaluations[f"{which} on collected/test"]["eval_id"])
             for which in ("pretrain", "finetune")
         }
-        # Human-test scenes are split apart from the structured split: how many did pretraining see?
-        unseen = {}
-        for which in ("pretrain", "finetune"):
-            eval_id = result.evaluations[f"{which} on collected/test"]["eval_id"]
-            per_repeat = con.execute(
-                "SELECT p.repeat, avg(p.success), count(*) FROM predictions p JOIN tasks t USING (task_id) "
-                "WHERE p.eval_id = ? AND t.split = 'test' GROUP BY 1 ORDER BY 1",
-                [eval_id],
-            ).fetchall()
-            values = [float(r[1]) for r in per_repeat]
-            unseen[which] = {
-                "success": round(100 * statistics.mean(values), 2) if values else None,
-                "std": round(100 * statistics.stdev(values), 2) if len(values) > 1 else 0.0,
-                "n": int(per_repeat[0][2]) if per_repeat else 0,
-            }
-        seen_share = con.execute(
-            "SELECT avg(CASE WHEN t.split = 'train' THEN 1.0 ELSE 0.0 END) FROM collected_instructions c "
-            "JOIN tasks t USING (task_id) WHERE c.split = 'test'"
-        ).fetchone()[0]
+        # Pretrained here, the structured split decides which human-test scenes pretraining saw;
+        # the shipped checkpoint learnt from another workspace, so it saw none of them.
+        seen = pretraining_scenes(con, result.evaluations) if args.pretrain else None
     train = sizes.get("train_simulated", 0) + sizes.get("train_human", 0)
     test = sizes.get("test_simulated", 0) + sizes.get("test_human", 0)
     before, after = (groups[which]["all"]["success"]["pct"] for which in ("pretrain", "finetune"))
@@ -156,8 +140,7 @@ def main(argv: list[str] | None = None) -> dict:
         "parent": result.pretrain_run,
         "human_test": {"not_finetuned": groups["pretrain"], "finetuned": groups["finetune"]},
         "difference_points": round(after - before, 2),
-        "human_test_on_pretraining_scenes": round(float(seen_share or 0.0), 3),
-        "human_test_unseen_scenes": unseen,
+        "human_test_pretraining_scenes": seen or "none: the shipped checkpoint learnt from another workspace",
         "full_size": train >= 7000 and test >= 2000,
         "target_met": train >= 7000 and test >= 2000 and after - before >= 10.0,
         "structured_test": {
@@ -167,6 +150,29 @@ def main(argv: list[str] | None = None) -> dict:
     }
     print(json.dumps(out, indent=1))
     return out
+
+
+def pretraining_scenes(con, evaluations: dict) -> dict:
+    """The share of the human test on scenes of the structured train split, and each checkpoint's
+    success on the human-test tasks of the structured test split (scenes pretraining never saw)."""
+    unseen = {}
+    for which in ("pretrain", "finetune"):
+        per_repeat = con.execute(
+            "SELECT p.repeat, avg(p.success), count(*) FROM predictions p JOIN tasks t USING (task_id) "
+            "WHERE p.eval_id = ? AND t.split = 'test' GROUP BY 1 ORDER BY 1",
+            [evaluations[f"{which} on collected/test"]["eval_id"]],
+        ).fetchall()
+        values = [float(r[1]) for r in per_repeat]
+        unseen[which] = {
+            "success": round(100 * statistics.mean(values), 2) if values else None,
+            "std": round(100 * statistics.stdev(values), 2) if len(values) > 1 else 0.0,
+            "n": int(per_repeat[0][2]) if per_repeat else 0,
+        }
+    share = con.execute(
+        "SELECT avg(CASE WHEN t.split = 'train' THEN 1.0 ELSE 0.0 END) FROM collected_instructions c "
+        "JOIN tasks t USING (task_id) WHERE c.split = 'test'"
+    ).fetchone()[0]
+    return {"share_on_train_scenes": round(float(share or 0.0), 3), "unseen_scenes": unseen}
 
 
 METRICS = ("success", "top1", "placeable")
