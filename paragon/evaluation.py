@@ -31,6 +31,9 @@ straightforward reference (one full forward pass per repeat, one prediction scor
 
 Tables (docs/training.md): ``evaluation_runs``, ``evaluation_metrics``, ``predictions``, and
 ``prediction_attention`` (the soft parser's attention of repeat 0, for reports).
+
+The module reads top to bottom as one evaluation does: groups and scores, the bootstrap,
+predicting, ``evaluate``, storing (about 550 lines; the Ray backend is ``evaluation_ray``).
 """
 
 from __future__ import annotations
