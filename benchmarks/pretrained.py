@@ -137,6 +137,7 @@ def model_card(state: dict, quality: dict, data: dict, size_bytes: int) -> str:
     if curve:
         limit = quality.get("curve_limit") or "all"
         lines += [f"Learning curve (`success` on {limit} val tasks, one repeat): {curve}.", ""]
+    lines += ['The paper\'s ablations beside it, on the same data: docs/training.md, "Quality".', ""]
     lines += [
         "## Limits",
         "- Templated instructions only: people's words need fine-tuning (`finetune --recipe human`).",
