@@ -86,15 +86,21 @@ def resolve_checkpoint(workspace: Workspace, spec: str | Path) -> Path:
     raise ValueError(f"no checkpoint {str(spec)!r} (a .pt file, a run folder under checkpoints/, or a run id)")
 
 
+def checkpoint_state_of(path: Path, device: str | torch.device = "cpu") -> dict[str, Any]:
+    """The plain contents of a checkpoint file; anything but a paragon checkpoint is refused."""
+    state = torch_load(path, device)
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a paragon checkpoint (format {state.get('format')!r})")
+    return state
+
+
 def load_checkpoint(path: str | Path, device: str = "cpu", inference: Mapping[str, Any] | None = None) -> Checkpoint:
     """Rebuild the model of a checkpoint file, in eval mode on ``device``; ``inference``
     overrides fields of its config that only change how it infers (``INFERENCE_FIELDS``)."""
     from paragon.modeling_paragon import ParagonModel
 
     path = Path(path)
-    state = torch_load(path, device)
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a paragon checkpoint (format {state.get('format')!r})")
+    state = checkpoint_state_of(path, device)
     config = ParagonConfig.from_dict(state["model_config"])
     if inference:
         check_inference_fields(inference)
@@ -151,9 +157,7 @@ def load_parent(model: torch.nn.Module, state: Mapping[str, torch.Tensor], paren
 def export_weights(source: Path, target: Path, run_id: str) -> dict[str, Any]:
     """Write ``source``'s weights and what made them to ``target`` (atomically), named ``run_id``,
     without the state that only resumes a run; returns what was written."""
-    state = torch_load(source)
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{source} is not a paragon checkpoint (format {state.get('format')!r})")
+    state = checkpoint_state_of(source)
     exported = {k: v for k, v in state.items() if k not in RESUME_ONLY}
     exported.update(run_id=run_id, exported_from={"run_id": state["run_id"], "step": state["step"]})
     target.parent.mkdir(parents=True, exist_ok=True)
