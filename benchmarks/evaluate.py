@@ -7,12 +7,14 @@ Without ``--workspace`` a temporary one is generated (``--scenes`` at 320x240) a
 trained for ``--train-steps`` steps (evaluation speed does not depend on how well it places).
 Then, on the test split (features cached before anything is timed):
 
-* ``previous``: the path ``evaluate`` took before (kept here only, to measure against): one
-  full forward pass per repeat (the parser and grounding again each time, the GNN's particles
-  resampled with ``torch.gather``) and ``programs.scores`` once per prediction, then
-  ``summarise``; forward passes, scoring and ``summarise`` timed apart;
-* ``current``: the same stages as ``evaluate`` runs them now: ``predict_repeats`` (each batch
-  encoded once for all repeats), ``score_repeats``, ``summarise``;
+* ``previous``: the path ``evaluate`` took before (kept here only, to measure against):
+  ``predict_repeats`` with the particle GNN's differentiable path (``ParticleGNN.iterate``:
+  every particle computed on the whole batch, each context particle's observation computed
+  again), then ``score_repeats`` and ``summarise``; forward passes, scoring and ``summarise``
+  timed apart;
+* ``current``: the same stages as ``evaluate`` runs them now: ``predict_repeats`` without
+  autograd (``ParticleGNN.iterate_blocked``: each distinct resampled particle once, on blocks
+  that stay in cache), ``score_repeats``, ``summarise``;
 * ``evaluate_call``: the whole ``evaluate(..., store=False)`` call (loading the checkpoint and
   the examples included), and ``store_s``, what ``store_evaluation`` then takes (it writes the
   evaluation into the workspace, as ``evaluate`` does; running again replaces it);
@@ -42,12 +44,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from train import generated  # noqa: E402  (benchmarks/train.py, beside this script)
 
-from paragon import gnn  # noqa: E402
 from paragon.checkpoint import load_checkpoint, resolve_checkpoint  # noqa: E402
 from paragon.data import DataSelection  # noqa: E402
 from paragon.evaluation import (  # noqa: E402
     evaluate,
-    predict_examples,
     predict_repeats,
     prepared_examples,
     score_repeats,
@@ -57,7 +57,7 @@ from paragon.evaluation import (  # noqa: E402
 from paragon.recipe import load_recipe  # noqa: E402
 from paragon.seeding import seed_for  # noqa: E402
 from paragon.training import train  # noqa: E402
-from paragon_data.programs import METRICS, Program, scores  # noqa: E402
+from paragon_data.programs import METRICS  # noqa: E402
 from paragon_data.workspace import open_workspace  # noqa: E402
 
 
@@ -90,36 +90,24 @@ def stages(
     }
 
 
-def gather_along_k(x: torch.Tensor, ancestors: torch.Tensor) -> torch.Tensor:
-    """The GNN's particle reindexing as it was: ``torch.gather`` with an expanded index."""
-    B, V, K, D = x.shape
-    return x.gather(2, ancestors[:, None, :, None].expand(B, V, K, D))
-
-
 @contextlib.contextmanager
-def previous_gather():
-    kept = gnn.gather_particles
-    gnn.gather_particles = gather_along_k
+def differentiable_gnn(model: torch.nn.Module):
+    """The particle GNN's differentiable path (``ParticleGNN.iterate``), which evaluation ran
+    before: grad mode on (the GNN's switch), every parameter frozen so that no graph is recorded."""
+    flags = [p.requires_grad for p in model.parameters()]
+    model.requires_grad_(False)
     try:
-        yield
+        with torch.enable_grad():
+            yield
     finally:
-        gnn.gather_particles = kept
+        for p, flag in zip(model.parameters(), flags):
+            p.requires_grad_(flag)
 
 
 def previous_predictions(checkpoint, examples, seeds, batch_size):
-    """One full forward pass per repeat, as ``evaluate`` ran them before."""
-    with previous_gather():
-        return [predict_examples(checkpoint, examples, s, batch_size, attention=r == 0) for r, s in enumerate(seeds)]
-
-
-def previous_scores(examples, runs) -> dict[str, np.ndarray]:
-    """``programs.scores`` once per prediction, as ``evaluate`` scored before: (R, N) per metric."""
-    out = np.empty((len(runs), len(examples), len(METRICS)))
-    for r, run in enumerate(runs):
-        for i, ex in enumerate(examples):
-            got = scores(Program.from_json(ex.program), run.particles[i], run.weights[i], ex.layout)
-            out[r, i] = [getattr(got, name) for name in METRICS]
-    return {name: out[..., m] for m, name in enumerate(METRICS)}
+    """``predict_repeats`` (its body, without its inference mode) on the GNN's differentiable path."""
+    with differentiable_gnn(checkpoint.model):
+        return predict_repeats.__wrapped__(checkpoint, examples, seeds, batch_size, attention=True)
 
 
 def same(a, b) -> bool:
@@ -157,7 +145,7 @@ def main() -> None:
         batch = args.batch_size
 
         old_runs, old_forward_wall, old_forward_cpu = timed(previous_predictions, checkpoint, examples, seeds, batch)
-        old_scored, old_score_wall, old_score_cpu = timed(previous_scores, examples, old_runs)
+        old_scored, old_score_wall, old_score_cpu = timed(score_repeats, examples, old_runs)
         _, old_sum_wall, old_sum_cpu = timed(summarise, examples, old_scored, 0)
         runs, forward_wall, forward_cpu = timed(predict_repeats, checkpoint, examples, seeds, batch, attention=True)
         scored, score_wall, score_cpu = timed(score_repeats, examples, runs)
@@ -173,7 +161,10 @@ def main() -> None:
         identical = all(
             np.array_equal(old_scored[name], local.scores[name]) and np.array_equal(scored[name], local.scores[name])
             for name in METRICS
-        ) and all(np.array_equal(a.particles, b.particles) for a, b in zip(old_runs, runs))
+        ) and all(
+            np.array_equal(a.particles, b.particles) and np.array_equal(a.weights, b.weights)
+            for a, b in zip(old_runs, runs)
+        )
         on_ray = None
         if not args.no_ray:
             import ray

@@ -25,7 +25,8 @@ resamples, seeded by the evaluation's seed; sampling error over which tasks were
 
 Speed without changing a bit (``benchmarks/evaluate.py`` measures it beside the path it
 replaced): each batch is collated and encoded (parser, grounding: nothing random in eval mode)
-once and only the particle GNN runs once per repeat; a group's metrics share its bootstrap draws;
+once and only the particle GNN runs once per repeat, without autograd on its blocked path
+(``ParticleGNN.iterate_blocked``: each distinct resampled particle once); a group's metrics share its bootstrap draws;
 the ``predictions`` rows go to DuckDB as Arrow columns. A test pins the results to a
 straightforward reference (one full forward pass per repeat, one prediction scored at a time).
 
@@ -251,7 +252,7 @@ def summarise(
     return sorted(metrics, key=lambda m: (order[m.group_kind], m.group_name))
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def predict_repeats(
     checkpoint: Checkpoint,
     examples: Sequence[Example],

@@ -17,7 +17,7 @@ Notation: B batch, N slots, O objects, K particles, D particle dim, Dw word dim.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -40,9 +40,18 @@ class FactorInputs:
     subject_belief: Tensor | None  # (B, O) the moved object's grounding
     bounds: Tensor | None  # (B, 4) workspace bounds, table metres
 
+    def examples(self, index: slice) -> FactorInputs:
+        """The same inputs for some of the examples (every field is per example)."""
+        return FactorInputs(*(None if (v := getattr(self, f.name)) is None else v[index] for f in fields(self)))
+
 
 class TargetFactor(nn.Module):
     """A log-potential on the target's placements (the interface the GNN loops over)."""
+
+    # Whether it runs a network on every particle (and slot): evaluation then runs all but its
+    # one-wide output layer on blocks of examples, whose tensors stay in cache (``hidden``,
+    # ``from_hidden``; ``paragon.gnn.log_potential_blocked``).
+    per_particle_network = False
 
     @property
     def active(self) -> bool:
@@ -51,6 +60,14 @@ class TargetFactor(nn.Module):
 
     def log_potential(self, x: Tensor, seen: Tensor, scene: FactorInputs) -> Tensor:
         """(B, K) at placements x (B, K, 2), references at seen (B, N, K, 2)."""
+        raise NotImplementedError
+
+    def hidden(self, x: Tensor, seen: Tensor, scene: FactorInputs) -> Tensor:
+        """With ``per_particle_network``: its network's last hidden layer (B, R, K, D), R rows per particle."""
+        raise NotImplementedError
+
+    def from_hidden(self, hidden: Tensor, scene: FactorInputs) -> Tensor:
+        """With ``per_particle_network``: ``log_potential`` (B, K) from ``hidden``'s output."""
         raise NotImplementedError
 
 
@@ -125,6 +142,8 @@ class RelationFactor(TargetFactor):
         x (B, K, 2), seen (B, N, K, 2), relation_emb (B, N, Dw), gate (B, N) -> (B, K).
     """
 
+    per_particle_network = True
+
     def __init__(self, word_dim: int, dim: int):
         super().__init__()
         self.offset = nn.Linear(3, dim)
@@ -133,18 +152,35 @@ class RelationFactor(TargetFactor):
 
     def logits(self, offsets: Tensor, relation_emb: Tensor) -> Tensor:
         """s (B, N, P) for offsets (B, N, P, 2) of P points from node n's object, relations (B, N, Dw)."""
+        return self.out[-1](self.hidden_at(offsets, relation_emb)).squeeze(-1)
+
+    def hidden_at(self, offsets: Tensor, relation_emb: Tensor) -> Tensor:
+        """The last hidden layer (B, N, P, D) of :meth:`logits`."""
         d = torch.cat([offsets, offsets.norm(dim=-1, keepdim=True)], dim=-1)  # (B, N, P, 3)
-        return self.out(self.offset(d) + self.relation(relation_emb)[:, :, None]).squeeze(-1)
+        return self.out[:-1](self.offset(d) + self.relation(relation_emb)[:, :, None])
+
+    def weighed(self, hidden: Tensor, gate: Tensor) -> Tensor:
+        """(B, K): the gated log-sigmoid of the logits out of ``hidden`` (B, N, K, D), summed over slots."""
+        s = self.out[-1](hidden).squeeze(-1)  # (B, N, K)
+        return (F.logsigmoid(s) * gate[..., None]).sum(dim=1)
 
     def forward(self, x: Tensor, seen: Tensor, relation_emb: Tensor, gate: Tensor) -> Tensor:
-        s = self.logits(x.detach()[:, None] - seen, relation_emb)  # (B, N, K)
-        return (F.logsigmoid(s) * gate[..., None]).sum(dim=1)  # (B, K)
+        return self.weighed(self.hidden_at(x.detach()[:, None] - seen, relation_emb), gate)
+
+    @staticmethod
+    def slot_weights(scene: FactorInputs) -> Tensor:
+        """Each slot's gate (B, N), less the share of it that names "between" (a relation of two
+        objects, :class:`BetweenFactor`'s) when that factor is on."""
+        return scene.gate if scene.between_share is None else scene.gate * (1 - scene.between_share)
 
     def log_potential(self, x: Tensor, seen: Tensor, scene: FactorInputs) -> Tensor:
-        """Each slot weighed by its gate, less the share of it that names "between" (a relation
-        of two objects, :class:`BetweenFactor`'s) when that factor is on."""
-        one_object = scene.gate if scene.between_share is None else scene.gate * (1 - scene.between_share)
-        return self(x, seen, scene.relation_emb, one_object)
+        return self(x, seen, scene.relation_emb, self.slot_weights(scene))
+
+    def hidden(self, x: Tensor, seen: Tensor, scene: FactorInputs) -> Tensor:
+        return self.hidden_at(x.detach()[:, None] - seen, scene.relation_emb)  # (B, N, K, D)
+
+    def from_hidden(self, hidden: Tensor, scene: FactorInputs) -> Tensor:
+        return self.weighed(hidden, self.slot_weights(scene))
 
 
 BETWEEN = RELATIONS.index("between")
@@ -179,6 +215,8 @@ class BetweenFactor(TargetFactor):
         x (B, K, 2), seen (B, N, K, 2), weight (B, N) -> (B, K).
     """
 
+    per_particle_network = True
+
     def __init__(self, dim: int):
         super().__init__()
         self.net = nn.Sequential(
@@ -201,16 +239,36 @@ class BetweenFactor(TargetFactor):
 
     def logits(self, x: Tensor, a: Tensor, b: Tensor) -> Tensor:
         """s (...) for placements x between ends a and b, each (..., 2)."""
-        return self.net(self.features(x, a, b)).squeeze(-1)
+        return self.net[-1](self.hidden_at(x, a, b)).squeeze(-1)
+
+    def hidden_at(self, x: Tensor, a: Tensor, b: Tensor) -> Tensor:
+        """The last hidden layer (..., D) of :meth:`logits`."""
+        return self.net[:-1](self.features(x, a, b))
 
     def target_logits(self, points: Tensor, ends: Tensor) -> Tensor:
         """s (B, P) at ``between_points`` (B, P, 2) for ``between_ends`` (B, 2, 2): what ``J_between`` reads."""
         return self.logits(points, ends[:, :1], ends[:, 1:])
 
     def forward(self, x: Tensor, seen: Tensor, weight: Tensor) -> Tensor:
+        return self.weighed(self.pair_hidden(x, seen), weight)
+
+    def pair_hidden(self, x: Tensor, seen: Tensor) -> Tensor:
+        """The last hidden layer (B, P, K, D) for every pair n < m of the N nodes."""
         n, m = torch.triu_indices(seen.shape[1], seen.shape[1], offset=1, device=seen.device)  # (P,) each
-        s = self.logits(x.detach()[:, None], seen[:, n], seen[:, m])  # (B, P, K)
-        return (F.logsigmoid(s) * (weight[:, n] * weight[:, m])[..., None]).sum(dim=1)  # (B, K)
+        return self.hidden_at(x.detach()[:, None], seen[:, n], seen[:, m])
+
+    def weighed(self, hidden: Tensor, weight: Tensor) -> Tensor:
+        """(B, K): each pair's log-sigmoid of the logits out of ``hidden`` (B, P, K, D) weighed by
+        its two slots' ``weight`` (B, N), summed over pairs."""
+        n, m = torch.triu_indices(weight.shape[1], weight.shape[1], offset=1, device=weight.device)  # (P,) each
+        s = self.net[-1](hidden).squeeze(-1)  # (B, P, K)
+        return (F.logsigmoid(s) * (weight[:, n] * weight[:, m])[..., None]).sum(dim=1)
 
     def log_potential(self, x: Tensor, seen: Tensor, scene: FactorInputs) -> Tensor:
         return self(x, seen, scene.gate * scene.between_share)
+
+    def hidden(self, x: Tensor, seen: Tensor, scene: FactorInputs) -> Tensor:
+        return self.pair_hidden(x, seen)
+
+    def from_hidden(self, hidden: Tensor, scene: FactorInputs) -> Tensor:
+        return self.weighed(hidden, scene.gate * scene.between_share)

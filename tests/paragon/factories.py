@@ -15,9 +15,7 @@ SIZES = ("num_particles", "eval_particles", "gnn_iters", "particle_dim")
 PAPER_SWITCHES = {k: v for k, v in load_recipe("paper").model.items() if k not in SIZES}
 
 # Small dimensions so the whole suite runs in seconds on two cores.
-SMALL = ParagonConfig(
-    **PAPER_SWITCHES,
-    eval_particles=0,
+SMALL_DIMS = dict(
     word_dim=24,
     visual_dim=16,
     crop_size=16,
@@ -33,6 +31,7 @@ SMALL = ParagonConfig(
     gnn_iters=3,
     particle_dim=16,
 )
+SMALL = ParagonConfig(**PAPER_SWITCHES, eval_particles=0, **SMALL_DIMS)
 
 
 def small_config(**changes: object) -> ParagonConfig:

@@ -489,8 +489,10 @@ def test_evaluate_help_names_every_inference_setting() -> None:
 
 
 def reference_predictions(checkpoint, examples, seed: int, batch_size: int) -> Predictions:
-    """One full forward pass per batch (parser and grounding included), the GNN's particles
-    reindexed with ``torch.gather``: how evaluation predicted before batches were encoded once."""
+    """One full forward pass per batch (parser and grounding included) on the GNN's
+    differentiable path (grad mode on: ``ParticleGNN.iterate``, every particle on the whole batch),
+    the particles reindexed with ``torch.gather``: how evaluation predicted before batches were
+    encoded once and before the GNN computed each distinct resampled particle once."""
     from paragon import gnn
     from paragon.data import denormalise
 
@@ -502,7 +504,7 @@ def reference_predictions(checkpoint, examples, seed: int, batch_size: int) -> P
     particles, weights = [], []
     kept, gnn.gather_particles = gnn.gather_particles, gather_along_k
     try:
-        with torch.no_grad():
+        with torch.enable_grad():
             for start in range(0, len(examples), batch_size):
                 chunk = examples[start : start + batch_size]
                 generator = torch.Generator().manual_seed(seed_for(seed, start))
@@ -510,8 +512,8 @@ def reference_predictions(checkpoint, examples, seed: int, batch_size: int) -> P
                     collate(chunk, supervision=False), alpha=checkpoint.config.alpha(False), generator=generator
                 )
                 bounds = torch.tensor([ex.bounds for ex in chunk], dtype=torch.float64)
-                particles.append(denormalise(out.particles.double(), bounds[:, None, :]).numpy())
-                weights.append(out.log_weights.double().exp().numpy())
+                particles.append(denormalise(out.particles.detach().double(), bounds[:, None, :]).numpy())
+                weights.append(out.log_weights.detach().double().exp().numpy())
     finally:
         gnn.gather_particles = kept
     return Predictions(np.concatenate(particles), np.concatenate(weights))

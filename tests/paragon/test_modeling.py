@@ -4,6 +4,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from paragon import gnn as gnn_module
+from paragon.configuration_paragon import ParagonConfig
 from paragon.factors import BetweenFactor, RelationFactor
 from paragon.gnn import ParticleGNN, soft_resample
 from paragon.grounding import Grounding, close_duplicate_slots, exclude_subject
@@ -13,7 +15,7 @@ from paragon.modeling_paragon import ParagonModel
 from paragon.parsing import Parse, batch_parses
 from paragon.soft_parsing import DependencyMPNN, SlotAttention, SoftParser
 from paragon_data.relations import COLLISION_CLEARANCE, Frame, between_margin, pair_margin
-from tests.paragon.factories import collate, make_batch, make_example, small_config
+from tests.paragon.factories import SMALL_DIMS, collate, make_batch, make_example, small_config
 
 
 def padded_pair(config):
@@ -329,6 +331,44 @@ def test_a_gated_slot_never_reaches_the_target(config, batch):
     for a, b in zip(run(rel), run(changed_gated)):
         close(a, b)  # slot 1 is gated: its relation changes nothing
     assert not torch.allclose(run(rel)[0], run(changed_open)[0])
+
+
+SHIPPED_SMALL = ParagonConfig(**SMALL_DIMS)  # the shipped model's switches (the defaults), small
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        SHIPPED_SMALL.replace(eval_particles=8),  # K a multiple of 4: the factors run on blocks too
+        SHIPPED_SMALL.replace(eval_particles=10),
+        SHIPPED_SMALL.replace(eval_particles=8, alpha_eval=0.5),
+        SHIPPED_SMALL.replace(eval_particles=8, num_slots=1),  # V = 2: the fewest rows
+        small_config(),  # the paper's switches
+        small_config(resampling=False),
+        small_config(particles=False),  # K = 1
+    ],
+    ids=["shipped", "shipped-k10", "shipped-soft", "one-slot", "paper", "no-resampling", "no-particles"],
+)
+def test_evaluation_without_autograd_gives_the_differentiable_path_to_the_last_bit(config, monkeypatch):
+    """Without autograd the GNN computes each distinct resampled particle once, on blocks of
+    rows, with in-place steps, and the factors' networks on blocks of examples
+    (``ParticleGNN.iterate_blocked``): the particles and weights are those of the differentiable
+    path to the last bit, with blocks of a few rows and with the whole batch in one block."""
+    torch.manual_seed(0)
+    model = ParagonModel(config).eval()
+    for batch in (make_batch(config, batch_size=5), make_batch(config, batch_size=1)):
+
+        def run(batch=batch):
+            return model(batch, alpha=config.alpha(False), generator=torch.Generator().manual_seed(3))
+
+        with torch.enable_grad():
+            expected = run()
+        for rows in (16, 4096):
+            monkeypatch.setattr(gnn_module, "BLOCK_ROWS", rows)
+            with torch.inference_mode():
+                got = run()
+            assert torch.equal(got.particles, expected.particles)
+            assert torch.equal(got.log_weights, expected.log_weights)
 
 
 def test_the_anchored_decoder_offsets_particles_from_the_observed_references(config, batch):
