@@ -52,6 +52,7 @@ from paragon_data.generate import (
 from paragon_data.native import native_output_to
 from paragon_data.scenes import sample_scene
 from paragon_data.sim import Simulator
+from paragon_data.storage import ImageStore, image_store
 from paragon_data.workspace import init_workspace
 
 STAGES = {  # stage: (object, attribute) wrapped by a CPU timer
@@ -61,7 +62,7 @@ STAGES = {  # stage: (object, attribute) wrapped by a CPU timer
     "sampling": [(generate, "sample_scene"), (generate, "sample_program"), (generate, "feasible_placements")],
     "rendering": [(Simulator, "render")],
     "encoding": [(generate, "encode_image")],
-    "writing": [(generate, "atomic_write_bytes")],  # + the DuckDB commits, timed in ``breakdown``
+    "writing": [(ImageStore, "write")],  # + the DuckDB commits, timed in ``breakdown``
 }
 
 
@@ -159,7 +160,7 @@ def breakdown(config, scenes: int, base: Path) -> dict:
         with workspace.connect() as con:
             pending = PendingRows()
             for block in world_blocks(list(range(scenes)), config.scenes_per_world):
-                for result in block_results(config, run_id, workspace.root, block):
+                for result in block_results(config, run_id, image_store(workspace), block):
                     pending.add(result)
                     if pending.scenes == COMMIT_SCENES:
                         spent["writing"] += commit(con, pending)

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 import numpy as np
 import torch
 
-from paragon_data.model_interface import Workspace, atomic_write_bytes, atomic_write_text
+from paragon_data.model_interface import Workspace, atomic_write_bytes, atomic_write_text, image_store
 
 if TYPE_CHECKING:
     from paragon.configuration_paragon import ParagonConfig
@@ -358,7 +358,7 @@ def _crops(
     for ex in examples:
         path = ex.task.image_path
         if path not in digests:
-            digests[path] = hashlib.sha1(workspace.resolve(path).read_bytes()).hexdigest()
+            digests[path] = hashlib.sha1(image_store(workspace).read(path)).hexdigest()
         keys.append(content_key(digests[path], ex.task.boxes))
 
     def compute(missing: list[int]) -> list[np.ndarray]:

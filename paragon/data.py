@@ -48,7 +48,6 @@ import hashlib
 from dataclasses import asdict, dataclass, field
 from typing import Any, Sequence
 
-import cv2
 import duckdb
 import numpy as np
 import pandas as pd
@@ -61,6 +60,8 @@ from paragon_data.model_interface import (
     Layout,
     ObjectWords,
     Workspace,
+    decode_image,
+    image_store,
     table_exists,
 )
 
@@ -458,8 +459,7 @@ def text_hash(text: str) -> str:
 
 def read_image(workspace: Workspace, relative: str) -> np.ndarray:
     """An image of the workspace as ``(H, W, 3)`` uint8 RGB."""
-    path = workspace.resolve(relative)
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"cannot read image {relative!r} of the workspace")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    try:
+        return decode_image(image_store(workspace).read(relative))
+    except ValueError as unreadable:
+        raise ValueError(f"cannot read image {relative!r} of the workspace: {unreadable}") from unreadable

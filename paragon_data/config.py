@@ -97,6 +97,35 @@ class GenerateConfig:
 
 
 @dataclass(frozen=True)
+class StorageConfig:
+    """Where the workspace keeps its generated images (``paragon_data.storage``)."""
+
+    # "" keeps them in the workspace's images/ folder; an fsspec URI (s3://bucket/prefix,
+    # gs://bucket/prefix, file:///mnt/data/images) stands for that folder instead.
+    images: str = ""
+
+    def __post_init__(self) -> None:
+        if self.images:
+            check_uri(self.images, "storage.images")
+
+
+def check_uri(uri: str, where: str) -> None:
+    """Refuse what is not an fsspec URI of a known filesystem whose path stays where it says."""
+    import fsspec
+
+    protocol, sep, path = uri.partition("://")
+    if not sep or not path.strip("/"):
+        raise ConfigError(
+            f"{where} = {uri!r}: expected a URI such as s3://bucket/prefix or file:///mnt/images, "
+            'or "" for the workspace\'s images/ folder'
+        )
+    if protocol not in fsspec.available_protocols():
+        raise ConfigError(f"{where} = {uri!r}: fsspec knows no filesystem {protocol!r}")
+    if ".." in path.split("/") or any(c in path for c in "?#"):
+        raise ConfigError(f"{where} = {uri!r}: the path may hold neither '..' nor '?' or '#'")
+
+
+@dataclass(frozen=True)
 class WorkspaceConfig:
     """Everything in ``paragon.toml``: one section per stage, each a config dataclass.
 
@@ -111,6 +140,7 @@ class WorkspaceConfig:
     serve: ServeConfig = field(default_factory=lambda: ServeConfig())
     qc: QCConfig = field(default_factory=lambda: QCConfig())
     split: SplitConfig = field(default_factory=lambda: SplitConfig())
+    storage: StorageConfig = field(default_factory=lambda: StorageConfig())
 
 
 C = TypeVar("C")

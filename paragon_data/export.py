@@ -35,7 +35,7 @@ import secrets
 import shutil
 import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -43,6 +43,7 @@ import pyarrow.parquet as pq
 
 from paragon_data import __version__
 from paragon_data.instructions import RELATION_PHRASES
+from paragon_data.storage import image_store
 from paragon_data.workspace import Workspace, WorkspaceError
 
 __all__ = ["ExportSummary", "export_dataset", "workspace_salt", "FORMATS", "hf_features"]
@@ -270,10 +271,7 @@ def _with_images(workspace: Workspace, batch: pa.RecordBatch) -> pa.RecordBatch:
 def _image_cell(workspace: Workspace, path: str | None) -> dict | None:
     if path is None:
         return None
-    file = workspace.resolve(path)
-    if not file.is_file():
-        raise WorkspaceError(f"image {path} is in the database but not in the workspace; nothing was exported")
-    return {"bytes": file.read_bytes(), "path": file.name}
+    return {"bytes": image_store(workspace).read(path), "path": PurePosixPath(path).name}
 
 
 def _write_hf(workspace: Workspace, con, query: str, out: Path) -> dict[str, int]:

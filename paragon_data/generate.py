@@ -3,7 +3,8 @@
 The work unit is one scene index. ``generate_scene`` turns (config, index) into a
 ``SceneResult`` using one ``Simulator`` and nothing else, with its own random generator derived
 from (seed, index): scene ``i`` is the same whether it runs first or last, alone or in a pool (or
-on a Ray worker). Workers write images under the workspace (atomically) and hand each finished
+on a Ray worker). Workers write images to the workspace's image store (``paragon_data.storage``:
+its images/ folder or a URI standing for it) and hand each finished
 scene's rows to one writer process as soon as it is done; the writer loads them into DuckDB in
 small transactions (``COMMIT_SCENES`` scenes, or fewer once the oldest has waited
 ``COMMIT_SECONDS``), so a killed run loses at most one such group besides the scenes its workers
@@ -23,7 +24,6 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
@@ -40,6 +40,7 @@ from paragon_data.relations import Frame, Layout
 from paragon_data.render import Box, boxes_from_segmentation, encode_image
 from paragon_data.scenes import WORKSPACE_BOUNDS, ScenePlan, sample_scene
 from paragon_data.sim import Simulator, View, WorldSource
+from paragon_data.storage import ImageStore, forwarded_settings, image_store
 from paragon_data.tasks import (
     PROGRAM_RULES,
     available_references,
@@ -49,7 +50,7 @@ from paragon_data.tasks import (
     sample_task_kind,
 )
 from paragon_data.visibility import hidden_references, min_pixels, pixel_counts, too_small, visible_shares
-from paragon_data.workspace import Workspace, atomic_write_bytes
+from paragon_data.workspace import Workspace
 
 PLACEMENTS_PER_PROGRAM = 3  # settled tries of different points before a program counts as unstable
 NEIGHBOUR_SHIFT_LIMIT = 0.005  # m: moving the target must not push other objects further
@@ -194,7 +195,7 @@ def _readable(program: Program, before: list[int], after_boxes: list[Box], confi
     return not hidden_references(program, before, after, config.min_reference_visibility)
 
 
-def generate_scene(sim: Simulator, config: GenerateConfig, run_id: str, index: int, root: Path) -> SceneResult:
+def generate_scene(sim: Simulator, config: GenerateConfig, run_id: str, index: int, store: ImageStore) -> SceneResult:
     """Build scene ``index`` of the run, sample and place its task, render and write its images."""
     rng = np.random.default_rng([config.seed, index])
     plan = sample_scene(rng, config)
@@ -232,7 +233,7 @@ def generate_scene(sim: Simulator, config: GenerateConfig, run_id: str, index: i
     shares = dict(zip(views, visible_shares(*(pixel_counts(b, len(bodies)) for _, b in views.values()))))
     for phase, (view, boxes) in views.items():
         path = image_path(run_id, index, phase, config)
-        atomic_write_bytes(root / path, encode_image(view.rgba, config.image_format))
+        store.write(path, encode_image(view.rgba, config.image_format))
         rows["images"].append(image_row(view, phase, path, plan, task_id, scene_id, sim.renderer))
         rows["boxes"].extend(
             dict(image_id=f"{task_id}-{phase}", **box.__dict__, visible=shares[phase][box.obj_index]) for box in boxes
@@ -435,9 +436,9 @@ def clause_rows(program: Program, placed: np.ndarray, layout: Layout, task_id: s
 _WORKER: dict = {}
 
 
-def _init_worker(config: GenerateConfig, run_id: str, root: str, finished) -> None:
+def _init_worker(config: GenerateConfig, run_id: str, store: ImageStore, finished) -> None:
     """Pool initializer: what every block of scenes in this worker needs, and where results go."""
-    _WORKER.update(config=config, run_id=run_id, root=Path(root), finished=finished)
+    _WORKER.update(config=config, run_id=run_id, store=store, finished=finished)
 
 
 def world_blocks(indices: list[int], scenes_per_world: int) -> list[list[int]]:
@@ -448,7 +449,7 @@ def world_blocks(indices: list[int], scenes_per_world: int) -> list[list[int]]:
     return list(blocks.values())
 
 
-def block_results(config: GenerateConfig, run_id: str, root: Path, wanted: list[int]) -> Iterator[SceneResult]:
+def block_results(config: GenerateConfig, run_id: str, store: ImageStore, wanted: list[int]) -> Iterator[SceneResult]:
     """The ``wanted`` scenes of one block, simulated in a fresh world from the block's first scene,
     each yielded as soon as it is done.
 
@@ -464,7 +465,7 @@ def block_results(config: GenerateConfig, run_id: str, root: Path, wanted: list[
     keep = set(wanted)
     sim = _world_source(config.renderer).fresh()
     for index in range(first, wanted[-1] + 1):
-        result = generate_scene(sim, config, run_id, index, root)
+        result = generate_scene(sim, config, run_id, index, store)
         if index in keep:
             yield result
 
@@ -488,13 +489,13 @@ def close_worlds() -> None:
 
 def _work(wanted: list[int]) -> None:
     """Pool task: one block's scenes, each put on the worker's ``finished`` queue when done."""
-    config, run_id, root, finished = (_WORKER[k] for k in ("config", "run_id", "root", "finished"))
-    for result in block_results(config, run_id, root, wanted):
+    config, run_id, store, finished = (_WORKER[k] for k in ("config", "run_id", "store", "finished"))
+    for result in block_results(config, run_id, store, wanted):
         finished.put(result)
 
 
 def scene_results(
-    config: GenerateConfig, run_id: str, root: Path, indices: list[int], workers: int
+    config: GenerateConfig, run_id: str, store: ImageStore, indices: list[int], workers: int
 ) -> Iterator[SceneResult | None]:
     """Results of ``indices`` from ``workers`` processes, each as soon as its scene is done.
 
@@ -513,10 +514,10 @@ def scene_results(
         min(workers, len(blocks)),
         mp_context=context,
         initializer=_init_worker,
-        initargs=(config, run_id, str(root), finished),
+        initargs=(config, run_id, store, finished),
     )
     with pool:
-        with native_output_to(root / "logs" / f"generate-{run_id}.log"):  # workers print from C: to a log
+        with native_output_to(store.root / "logs" / f"generate-{run_id}.log"):  # workers print from C: to a log
             blocks_done = [pool.submit(_work, block) for block in blocks]  # the first submit starts them
         received = 0
         while received < len(indices):
@@ -554,13 +555,13 @@ def _raise_failed(blocks_done: list[Future]) -> None:
             _block_result(block)
 
 
-def _ray_block(config: GenerateConfig, run_id: str, root: str, wanted: list[int]) -> Iterator[SceneResult]:
-    """Ray generator task: one block's scenes (images written under ``root`` by the worker)."""
-    yield from block_results(config, run_id, Path(root), wanted)
+def _ray_block(config: GenerateConfig, run_id: str, store: ImageStore, wanted: list[int]) -> Iterator[SceneResult]:
+    """Ray generator task: one block's scenes (images written to ``store`` by the worker)."""
+    yield from block_results(config, run_id, store, wanted)
 
 
 def ray_scene_results(
-    config: GenerateConfig, run_id: str, root: Path, indices: list[int], address: str | None
+    config: GenerateConfig, run_id: str, store: ImageStore, indices: list[int], address: str | None
 ) -> Iterator[SceneResult | None]:
     """Results of ``indices`` from Ray tasks, one per block, each as soon as its scene is done.
 
@@ -574,10 +575,11 @@ def ray_scene_results(
     if not indices:
         return
     with ray_session(address) as ray:
-        block = ray.remote(num_cpus=1, max_retries=RETRIES)(_ray_block)
+        settings = {"env_vars": forwarded_settings()}  # the image store's filesystem options, for the workers
+        block = ray.remote(num_cpus=1, max_retries=RETRIES, runtime_env=settings)(_ray_block)
         shared = ray.put(config)
         running = [
-            block.remote(shared, run_id, str(root), wanted) for wanted in world_blocks(indices, config.scenes_per_world)
+            block.remote(shared, run_id, store, wanted) for wanted in world_blocks(indices, config.scenes_per_world)
         ]
         try:
             while running:
@@ -682,9 +684,9 @@ def run_generation(
         categories: dict[str, int] = {}
         renderer = ""
         if backend == "ray":
-            results = ray_scene_results(config, run_id, workspace.root, todo, address)
+            results = ray_scene_results(config, run_id, image_store(workspace), todo, address)
         else:
-            results = scene_results(config, run_id, workspace.root, todo, workers)
+            results = scene_results(config, run_id, image_store(workspace), todo, workers)
         for result in results:
             if result is not None:
                 pending.add(result)

@@ -51,6 +51,7 @@ from paragon_data.config import HitsConfig, as_dict
 from paragon_data.instructions import RELATION_PHRASES
 from paragon_data.mturk_format import EXTERNAL_SUBMIT_URL, csv_writer, html_question_xml
 from paragon_data.programs import Program
+from paragon_data.storage import image_store
 from paragon_data.workspace import CONFIG_NAME, Workspace
 
 MANIFEST_FORMAT = "paragon-hit-batch/1"
@@ -500,9 +501,9 @@ def outline_target(image: np.ndarray, box: tuple[int, int, int, int] | None, poi
 def _write_outlined(
     ws: Workspace, source: str, box: tuple[int, int, int, int] | None, point: tuple[float, float], dest: Path
 ) -> None:
-    image = cv2.imread(str(ws.resolve(source)), cv2.IMREAD_COLOR)
+    image = cv2.imdecode(np.frombuffer(image_store(ws).read(source), np.uint8), cv2.IMREAD_COLOR)
     if image is None:
-        raise HitsError(f"cannot read the image {source} of the workspace {ws.root}")
+        raise HitsError(f"cannot decode the image {source} of the workspace {ws.root}")
     ext = dest.suffix.lower()
     params = [cv2.IMWRITE_JPEG_QUALITY, 95] if ext in (".jpg", ".jpeg") else []
     ok, data = cv2.imencode(ext, outline_target(image, box, point), params)

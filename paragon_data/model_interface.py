@@ -8,6 +8,8 @@ generator, QC and the model's factors and metrics share); this module only names
 
 - the workspace: :class:`Workspace` (its database and folders), :class:`WorkspaceError`,
   ``table_exists`` and the atomic writes the feature cache and predictions use;
+- the images: ``image_store`` (where a workspace's images are, ``paragon_data.storage``) and
+  ``decode_image``;
 - the camera: :class:`Camera` (footprints from pixel boxes, what a robot would estimate) and
   ``TABLE_TOP_Z``;
 - the relations: ``RELATIONS`` (class ids of the relation head), their margins
@@ -31,6 +33,8 @@ from paragon_data.instructions import RELATION_PHRASES, ObjectWords, copies_of, 
 from paragon_data.instructions import SOURCE as TEMPLATE_SOURCE
 from paragon_data.programs import METRICS, Program, holds, repeat_scores, success
 from paragon_data.relations import COLLISION_CLEARANCE, RELATIONS, Frame, Layout, arity, between_margin, pair_margin
+from paragon_data.render import decode_image
+from paragon_data.storage import image_store
 from paragon_data.workspace import Workspace, WorkspaceError, atomic_write_bytes, atomic_write_text, table_exists
 
 __all__ = [
@@ -55,9 +59,11 @@ __all__ = [
     "between_margin",
     "check_backend",
     "copies_of",
+    "decode_image",
     "describe",
     "held_out_colours",
     "holds",
+    "image_store",
     "pair_margin",
     "ray_session",
     "repeat_scores",

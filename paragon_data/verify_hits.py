@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from decimal import ROUND_HALF_UP, Decimal
@@ -71,6 +70,7 @@ from paragon_data.hits import (
     write_manifest,
 )
 from paragon_data.mturk_format import EXTERNAL_SUBMIT_URL, html_question_xml
+from paragon_data.storage import image_store
 from paragon_data.workspace import Workspace
 
 KIND = "verify"
@@ -530,10 +530,7 @@ def _write_folder(ws: Workspace, folder: Path, manifest: dict[str, Any], hits: S
         for u in hit:
             dest = folder / _image_name(u)
             if not dest.exists():
-                source = ws.resolve(u.before_path)
-                if not source.is_file():
-                    raise HitsError(f"cannot read the image {u.before_path} of the workspace {ws.root}")
-                shutil.copyfile(source, dest)
+                dest.write_bytes(image_store(ws).read(u.before_path))
     env = template_environment()
     columns = manifest["input_columns"]
     (folder / INPUT_NAME).write_text(input_csv_text(columns, _input_rows(manifest)), encoding="utf-8", newline="")

@@ -24,7 +24,7 @@ import duckdb
 import tomli_w
 
 from paragon_data import __version__
-from paragon_data.config import WorkspaceConfig, as_dict, load_config
+from paragon_data.config import StorageConfig, WorkspaceConfig, as_dict, load_config
 
 CONFIG_NAME = "paragon.toml"
 DB_NAME = "paragon.duckdb"
@@ -218,17 +218,24 @@ def table_exists(con: duckdb.DuckDBPyConnection, name: str) -> bool:
     return bool(row and row[0])
 
 
-def init_workspace(root: Path) -> Workspace:
-    """Create (or complete) a workspace at ``root``; an existing config and database are kept."""
+def init_workspace(root: Path, images: str | None = None) -> Workspace:
+    """Create (or complete) a workspace at ``root``; an existing config and database are kept.
+
+    ``images``: where a new workspace keeps its images (``[storage] images``: "" for its images/
+    folder, or a URI such as ``s3://bucket/prefix``); an existing workspace must already say the same.
+    """
     root = root.resolve()
     if root.exists() and not root.is_dir():
         raise WorkspaceError(f"{root} is a file: a workspace is a folder; give a new or existing folder")
+    config = WorkspaceConfig() if images is None else WorkspaceConfig(storage=StorageConfig(images=images))
+    config_path = root / CONFIG_NAME
+    if config_path.exists():
+        _check_same_images(config_path, images)
     root.mkdir(parents=True, exist_ok=True)
     for folder in FOLDERS:
         (root / folder).mkdir(exist_ok=True)
-    config_path = root / CONFIG_NAME
     if not config_path.exists():
-        atomic_write_text(config_path, default_config_text())
+        atomic_write_text(config_path, config_text(config))
     workspace = Workspace(root=root, config=load_config(config_path))
     with workspace.connect() as con:
         apply_schema(con)
@@ -264,10 +271,20 @@ def apply_schema(con: duckdb.DuckDBPyConnection) -> None:
     )
 
 
-def default_config_text() -> str:
-    """The ``paragon.toml`` a new workspace starts with: every default, ready to edit."""
+def _check_same_images(config_path: Path, images: str | None) -> None:
+    """Refuse to re-initialise a workspace with another image store than its ``paragon.toml`` names."""
+    kept = load_config(config_path).storage.images
+    if images is not None and images != kept:
+        raise WorkspaceError(
+            f"{config_path} keeps images at {kept or 'the images/ folder'!r}, not {images!r}: "
+            "to move them, copy the files, then edit [storage] images there"
+        )
+
+
+def config_text(config: WorkspaceConfig) -> str:
+    """A ``paragon.toml`` holding every value of ``config``, ready to edit."""
     header = "# paragon workspace configuration: edit values, then re-run the stage.\n\n"
-    return header + tomli_w.dumps(as_dict(WorkspaceConfig()))
+    return header + tomli_w.dumps(as_dict(config))
 
 
 def atomic_write_text(path: Path, text: str) -> None:

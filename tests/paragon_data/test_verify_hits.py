@@ -19,6 +19,7 @@ from paragon_data.cli import app
 from paragon_data.config import HitsConfig, VerifyConfig
 from paragon_data.hits import HitsError
 from paragon_data.mturk_format import EXTERNAL_SUBMIT_URL
+from paragon_data.storage import ImageStore
 from paragon_data.workspace import Workspace, open_workspace
 
 from .verify_helpers import copy_workspace, parse_page
@@ -308,7 +309,7 @@ def _assert_nothing_recorded(ws: Workspace, folder: Path) -> None:
 
 def test_a_failure_while_writing_leaves_no_folder_and_no_rows(fresh: Workspace, tmp_path: Path, monkeypatch) -> None:
     calls = {"n": 0}
-    real = V.shutil.copyfile
+    real = ImageStore.read
 
     def flaky(*args, **kwargs):
         calls["n"] += 1
@@ -316,7 +317,7 @@ def test_a_failure_while_writing_leaves_no_folder_and_no_rows(fresh: Workspace, 
             raise OSError("disk full")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(V.shutil, "copyfile", flaky)
+    monkeypatch.setattr(ImageStore, "read", flaky)
     with pytest.raises(OSError, match="disk full"):
         V.build_verify_batch(fresh, HITS, VERIFY, out=tmp_path / "v", now=NOW)
     _assert_nothing_recorded(fresh, tmp_path / "v")
