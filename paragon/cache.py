@@ -27,12 +27,12 @@ import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
 
-from paragon_data.model_interface import Workspace, atomic_write_bytes, atomic_write_text, image_store
+from paragon_data.model_interface import Workspace, atomic_write_bytes, atomic_write_text, decode_image, image_store
 
 if TYPE_CHECKING:
     from paragon.configuration_paragon import ParagonConfig
@@ -200,6 +200,7 @@ class FeatureCache:
 
 
 CROP_VERSION = "1"  # bump when the cropping itself changes
+READ_CHUNK = 256  # images read at once for the crops (concurrently from an object store)
 
 
 class Encoders:
@@ -345,27 +346,31 @@ def _encode_crops(vision: "VisionEncoder", crops: list[np.ndarray]) -> list[np.n
     return list(np.split(feats, np.cumsum(counts)[:-1]))
 
 
+def _read_images(store: Any, paths: list[str]) -> Iterator[tuple[str, bytes]]:
+    """Each image of ``paths`` with its bytes, read ``READ_CHUNK`` at a time (concurrently from an
+    object store; a chunk's bytes are all that is held at once)."""
+    for start in range(0, len(paths), READ_CHUNK):
+        chunk = paths[start : start + READ_CHUNK]
+        yield from zip(chunk, store.read_many(chunk))
+
+
 def _crops(
     examples: Sequence["Example"], workspace: Workspace, config: "ParagonConfig", cache: FeatureCache, shard: str
 ) -> list[np.ndarray]:
     """Per example, uint8 crops ``(O, 3, S, S)`` of the before image, one per object."""
-    from paragon.data import read_image
     from paragon.encoders import crop_boxes
 
     size, pad = config.crop_size, config.crop_padding
-    digests: dict[str, str] = {}
-    keys = []
-    for ex in examples:
-        path = ex.task.image_path
-        if path not in digests:
-            digests[path] = hashlib.sha1(image_store(workspace).read(path)).hexdigest()
-        keys.append(content_key(digests[path], ex.task.boxes))
+    store = image_store(workspace)
+    paths = list(dict.fromkeys(ex.task.image_path for ex in examples))
+    digests = {path: hashlib.sha1(data).hexdigest() for path, data in _read_images(store, paths)}
+    keys = [content_key(digests[ex.task.image_path], ex.task.boxes) for ex in examples]
 
     def compute(missing: list[int]) -> list[np.ndarray]:
+        tasks = [examples[i].task for i in missing]
         out = []
-        for i in missing:
-            task = examples[i].task
-            pixels = crop_boxes(read_image(workspace, task.image_path), task.boxes, pad=pad, size=size)
+        for task, (_, data) in zip(tasks, _read_images(store, [task.image_path for task in tasks])):
+            pixels = crop_boxes(decode_image(data), task.boxes, pad=pad, size=size)
             out.append((pixels * 255.0).round().to(torch.uint8).numpy())
         return out
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import Any, Sequence
 
 from paragon_data.workspace import Workspace, WorkspaceError, atomic_write_bytes
 
@@ -49,7 +49,7 @@ class ImageStore:
         if not self.uri:
             atomic_write_bytes(self.root / IMAGES_FOLDER / key, data)
             return
-        fs, target = self._filesystem(key)
+        fs, (target,) = self._filesystem(key)
         try:
             if _is_local(fs):
                 atomic_write_bytes(Path(target), data)
@@ -67,7 +67,7 @@ class ImageStore:
             if not file.is_file():
                 raise WorkspaceError(f"image {path} is in the database but not in the workspace {self.root}")
             return file.read_bytes()
-        fs, target = self._filesystem(key)
+        fs, (target,) = self._filesystem(key)
         try:
             return fs.cat_file(target)
         except FileNotFoundError as missing:
@@ -77,6 +77,21 @@ class ImageStore:
         except Exception as failed:
             where = self.location(path)
             raise WorkspaceError(f"cannot read the image {where} ([storage] images): {failed!r}") from failed
+
+    def read_many(self, paths: Sequence[str]) -> list[bytes]:
+        """The bytes of each image of ``paths``, in order: an object store fetches them concurrently
+        (one request each, all in flight at once), which matters for the thousands a feature cache reads."""
+        if not self.uri:
+            return [self.read(path) for path in paths]
+        fs, targets = self._filesystem(*(_image_key(path) for path in paths))
+        try:
+            found = fs.cat(targets, on_error="return")
+        except Exception as failed:
+            raise WorkspaceError(f"cannot read images from {self.uri} ([storage] images): {failed!r}") from failed
+        for path, target in zip(paths, targets):
+            if isinstance(found.get(target), BaseException) or target not in found:
+                self.read(path)  # raises the error that names this image
+        return [found[target] for target in targets]
 
     def location(self, path: str) -> str:
         """Where the image at workspace path ``path`` is, for messages: a file or a URI."""
@@ -90,10 +105,12 @@ class ImageStore:
             raise WorkspaceError(f"image path {path!r} points outside the workspace {self.root}")
         return file
 
-    def _filesystem(self, key: str) -> tuple[Any, str]:
+    def _filesystem(self, *keys: str) -> tuple[Any, list[str]]:
+        """The URI's filesystem and each key's path on it."""
         import fsspec
 
-        return fsspec.core.url_to_fs(f"{self.uri.rstrip('/')}/{key}")
+        fs, root = fsspec.core.url_to_fs(self.uri)
+        return fs, [f"{root.rstrip('/')}/{key}" for key in keys]
 
 
 def image_store(workspace: Workspace) -> ImageStore:

@@ -125,6 +125,16 @@ def test_a_missing_object_names_its_uri(tmp_path, bucket) -> None:
         store.read("images/g1/0000/x.jpg")
 
 
+def test_many_images_come_back_in_order_and_a_missing_one_is_named(tmp_path, bucket) -> None:
+    for store in (ImageStore(tmp_path / "ws"), ImageStore(tmp_path / "ws", f"s3://{bucket}/many")):
+        paths = [f"images/g1/0000/{i}.jpg" for i in range(5)]
+        for i, path in enumerate(paths):
+            store.write(path, bytes([i]) * 3)
+        assert store.read_many(paths[::-1]) == [bytes([i]) * 3 for i in reversed(range(5))]
+        with pytest.raises(WorkspaceError, match="g1/0000/9.jpg"):
+            store.read_many([paths[0], "images/g1/0000/9.jpg"])
+
+
 def test_writing_to_a_bucket_that_does_not_exist_fails_clearly(tmp_path, s3_settings) -> None:
     store = ImageStore(tmp_path, "s3://no-such-bucket/ws")
     with pytest.raises(WorkspaceError, match="cannot write the image s3://no-such-bucket/ws/g1/x.jpg"):
