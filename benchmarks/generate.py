@@ -1,7 +1,7 @@
 """Benchmark ``generate``: full generation beside its render-only limit, and where the time goes.
 
 Usage: python benchmarks/generate.py [--scenes 200] [--workers 2] [--width 640 --height 480]
-                                     [--profile-scenes 32]
+                                     [--profile-scenes 32] [--images URI]
 Prints one JSON object with, from the same run:
 
 * ``full``: ``run_generation`` with ``--workers`` processes: pairs/s by the wall clock and by
@@ -19,6 +19,9 @@ Prints one JSON object with, from the same run:
   once per worker process, here once), building worlds (a fresh world and the table per block,
   the bodies per scene), and the rest (boxes, visibility, poses, text, saving and restoring
   states).
+
+With ``--images URI`` (e.g. ``s3://bucket/bench``, settings from ``FSSPEC_S3_*``), both runs
+write their images to that store (``URI/full``, ``URI/profile``) instead of the workspace folder.
 
 CPU time is the measure to compare across runs on a shared machine; wall time is printed too.
 """
@@ -72,8 +75,8 @@ def cpu_seconds() -> float:
     return me.ru_utime + me.ru_stime + children.ru_utime + children.ru_stime
 
 
-def full_generation(config, scenes: int, workers: int, base: Path) -> dict:
-    workspace = init_workspace(base / "full")
+def full_generation(config, scenes: int, workers: int, base: Path, images: str) -> dict:
+    workspace = init_workspace(base / "full", images=f"{images}/full" if images else None)
     memory = PeakMemory()
     memory.start()
     cpu = cpu_seconds()
@@ -134,7 +137,7 @@ def commit(con, pending: PendingRows) -> float:
     return time.process_time() - start
 
 
-def breakdown(config, scenes: int, base: Path) -> dict:
+def breakdown(config, scenes: int, base: Path, images: str) -> dict:
     """CPU seconds per stage for ``scenes`` scenes generated and committed in this process."""
     spent = dict.fromkeys(STAGES, 0.0)
     originals = []
@@ -153,7 +156,7 @@ def breakdown(config, scenes: int, base: Path) -> dict:
         for owner, name in targets:
             originals.append((owner, name, getattr(owner, name)))
             setattr(owner, name, timed(stage, getattr(owner, name)))
-    workspace = init_workspace(base / "profile")
+    workspace = init_workspace(base / "profile", images=f"{images}/profile" if images else None)
     run_id = run_id_for(config)
     total = time.process_time()
     try:
@@ -189,6 +192,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--renders", type=int, default=30)
     parser.add_argument("--profile-scenes", type=int, default=32)
+    parser.add_argument("--images", default="", help="an fsspec URI to write the images to (default: the workspace)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp)
@@ -198,10 +202,11 @@ def main() -> None:
             image_width=args.width,
             image_height=args.height,
         )
-        full = full_generation(config, args.scenes, args.workers, base)  # first: its peak memory is its own
+        # first: its peak memory is its own
+        full = full_generation(config, args.scenes, args.workers, base, args.images)
         with native_output_to(base / "native.log"):  # PyBullet and EGL print from C
             limit = render_limit(config, args.renders, args.workers)
-            stages = breakdown(config, args.profile_scenes, base)
+            stages = breakdown(config, args.profile_scenes, base, args.images)
             close_worlds()  # its goodbye goes to the log, not into the JSON
         by_cpu = full["pairs_per_second_by_cpu"]
         result = {
@@ -209,6 +214,7 @@ def main() -> None:
             "scenes": args.scenes,
             "workers": args.workers,
             "resolution": f"{args.width}x{args.height}",
+            "images": args.images or "workspace",
             "full": full,
             "share_of_render_limit": round(by_cpu / limit["pairs_per_second"], 2) if by_cpu else None,
             "render_limit": limit,
