@@ -231,13 +231,15 @@ def generate_scene(sim: Simulator, config: GenerateConfig, run_id: str, index: i
     rows["images"], rows["boxes"] = [], []
     views = {"before": (before, before_boxes), "after": (after, placement.after_boxes)}
     shares = dict(zip(views, visible_shares(*(pixel_counts(b, len(bodies)) for _, b in views.values()))))
+    encoded = {}
     for phase, (view, boxes) in views.items():
         path = image_path(run_id, index, phase, config)
-        store.write(path, encode_image(view.rgba, config.image_format))
+        encoded[path] = encode_image(view.rgba, config.image_format)
         rows["images"].append(image_row(view, phase, path, plan, task_id, scene_id, sim.renderer))
         rows["boxes"].extend(
             dict(image_id=f"{task_id}-{phase}", **box.__dict__, visible=shares[phase][box.obj_index]) for box in boxes
         )
+    store.write(encoded)
     rows["instructions"] = [
         dict(
             instruction_id=f"{task_id}-template",

@@ -39,25 +39,28 @@ class ImageStore:
     root: Path  # the workspace folder
     uri: str = ""  # "" or the URI that stands for root / "images"
 
-    def write(self, path: str, data: bytes) -> None:
-        """Store ``data`` as the image at workspace path ``path``, whole or not at all.
+    def write(self, images: dict[str, bytes]) -> None:
+        """Store each image of ``images`` (workspace path: bytes), each whole or not at all.
 
-        A local file is written beside its place and renamed into it; an object store's put
-        makes the object appear whole.
+        A local file is written beside its place and renamed into it; an object store's puts
+        (all in flight at once, so a scene's two images wait on the network once) make each
+        object appear whole. Returns once all are stored.
         """
-        key = _image_key(path)
+        keys = {path: _image_key(path) for path in images}
         if not self.uri:
-            atomic_write_bytes(self.root / IMAGES_FOLDER / key, data)
+            for path, data in images.items():
+                atomic_write_bytes(self.root / IMAGES_FOLDER / keys[path], data)
             return
-        fs, (target,) = self._filesystem(key)
+        fs, targets = self._filesystem(*keys.values())
         try:
             if _is_local(fs):
-                atomic_write_bytes(Path(target), data)
+                for target, data in zip(targets, images.values()):
+                    atomic_write_bytes(Path(target), data)
             else:
-                fs.pipe_file(target, data)
+                fs.pipe(dict(zip(targets, images.values())))
         except Exception as failed:  # the filesystem's own errors (no bucket, no credentials, ...)
-            where = self.location(path)
-            raise WorkspaceError(f"cannot write the image {where} ([storage] images): {failed!r}") from failed
+            where = ", ".join(self.location(path) for path in images)
+            raise WorkspaceError(f"cannot write the images {where} ([storage] images): {failed!r}") from failed
 
     def read(self, path: str) -> bytes:
         """The bytes of the image at workspace path ``path``; a clear error if it is not there."""

@@ -128,8 +128,7 @@ def test_a_missing_object_names_its_uri(tmp_path, bucket) -> None:
 def test_many_images_come_back_in_order_and_a_missing_one_is_named(tmp_path, bucket) -> None:
     for store in (ImageStore(tmp_path / "ws"), ImageStore(tmp_path / "ws", f"s3://{bucket}/many")):
         paths = [f"images/g1/0000/{i}.jpg" for i in range(5)]
-        for i, path in enumerate(paths):
-            store.write(path, bytes([i]) * 3)
+        store.write({path: bytes([i]) * 3 for i, path in enumerate(paths)})
         assert store.read_many(paths[::-1]) == [bytes([i]) * 3 for i in reversed(range(5))]
         with pytest.raises(WorkspaceError, match="g1/0000/9.jpg"):
             store.read_many([paths[0], "images/g1/0000/9.jpg"])
@@ -137,8 +136,8 @@ def test_many_images_come_back_in_order_and_a_missing_one_is_named(tmp_path, buc
 
 def test_writing_to_a_bucket_that_does_not_exist_fails_clearly(tmp_path, s3_settings) -> None:
     store = ImageStore(tmp_path, "s3://no-such-bucket/ws")
-    with pytest.raises(WorkspaceError, match="cannot write the image s3://no-such-bucket/ws/g1/x.jpg"):
-        store.write("images/g1/x.jpg", b"data")
+    with pytest.raises(WorkspaceError, match="cannot write the images s3://no-such-bucket/ws/g1/x.jpg"):
+        store.write({"images/g1/x.jpg": b"data"})
 
 
 @pytest.mark.parametrize("path", ["images/../paragon.toml", "/etc/passwd", "reports/x.png", "images", "images/a\\b"])
@@ -160,7 +159,7 @@ def test_a_link_out_of_the_local_images_folder_is_refused(tmp_path) -> None:
 
 def test_a_file_uri_store_writes_whole_files_and_reads_them_back(tmp_path) -> None:
     store = ImageStore(tmp_path / "ws", f"file://{tmp_path}/store")
-    store.write("images/g1/0000/a.jpg", b"bytes")
+    store.write({"images/g1/0000/a.jpg": b"bytes"})
     assert (tmp_path / "store" / "g1" / "0000" / "a.jpg").read_bytes() == b"bytes"
     assert store.read("images/g1/0000/a.jpg") == b"bytes"
     assert not list((tmp_path / "store" / "g1" / "0000").glob(".*"))  # no temporary file left
