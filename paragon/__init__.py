@@ -17,6 +17,7 @@ from paragon.cache import Encoders
 from paragon.checkpoint import (
     PRETRAINED,
     Checkpoint,
+    checkpoint_state_of,
     export_weights,
     load_checkpoint,
     resolve_checkpoint,
@@ -40,6 +41,7 @@ __all__ = [
     "ParagonModel",
     "Recipe",
     "bootstrap_interval",
+    "checkpoint_state_of",
     "draw_particles",
     "evaluate",
     "export_weights",

@@ -406,13 +406,13 @@ def _encoders(state: dict[str, Any], model_config: Any) -> Any:
 
 
 def _train(ws: Workspace, config: DemoConfig, state: dict[str, Any], progress: bool, console: Any) -> tuple[str, bool]:
-    from paragon import finished_run, load_checkpoint, load_recipe, resolve_checkpoint, train
+    from paragon import checkpoint_state_of, finished_run, load_recipe, resolve_checkpoint, train
 
     if config.pretrained:
         state["pretrain_ckpt"] = resolve_checkpoint(ws, config.pretrained)
-        parent = load_checkpoint(state["pretrain_ckpt"])
-        state["pretrain_run"] = parent.run_id
-        made_by = parent.state.get("exported_from", {"run_id": parent.run_id, "step": parent.step})
+        parent = checkpoint_state_of(state["pretrain_ckpt"])  # what it is, without building its model
+        state["pretrain_run"] = parent["run_id"]
+        made_by = parent.get("exported_from", {"run_id": parent["run_id"], "step": parent["step"]})
         made = f"run {made_by['run_id']}, step {made_by['step']}"
         return f"starts from the checkpoint {config.pretrained} ({made})", False
     recipe = load_recipe(config.pretrain_recipe, config.pretrain_overrides()).with_overrides(
