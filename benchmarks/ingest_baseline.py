@@ -10,8 +10,8 @@ SQLite for the result, nothing deliberately slow. Python loops are used only whe
 no vectorised equivalent: JSON parsing of ``Answer.taskAnswers`` and the one-typo
 (Damerau-Levenshtein <= 1) checks, which run once per distinct (word, term) pair.
 
-The rules, thresholds and decisions follow ``paragon_data/qc.py`` as it was before issue 29
-(``_evaluate``, ``_workers``, ``_decide``) and ``QCConfig``; the word lists and target terms are
+The rules, thresholds and decisions follow ``paragon_data.qc`` as it was before issue 29
+(``evaluate_rules``, ``store_workers``, ``decide``) and ``QCConfig``; the word lists and target terms are
 imported from there and from ``relations``, since they are the rules' definitions. The rules of
 issue 29 (``off_topic``, gold units read by meaning, the worker posterior, duplicates of long
 unusual text) are not written here: the baseline measures the cost of the earlier job. Left out,
@@ -739,7 +739,7 @@ def decide(
     e: pd.DataFrame, qc_flags: pd.DataFrame, qc_workers: pd.DataFrame, assignments: pd.DataFrame,
     unmapped: pd.DataFrame, config: QCConfig,
 ) -> tuple[pd.DataFrame, pd.DataFrame]:  # fmt: skip
-    """(``qc_answer_decisions``, ``qc_decisions``) with the logic of ``paragon_data.qc._decide``."""
+    """(``qc_answer_decisions``, ``qc_decisions``) with the logic of ``paragon_data.qc.decisions.decide``."""
     d = answer_decisions(e, qc_flags, qc_workers)
     decisions = assignment_decisions(d, qc_workers, assignments, unmapped, config)
     # Every answer of a rejected assignment is rejected too.
