@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 from paragon_data import hits as H
 from paragon_data.cli import app
 from paragon_data.config import ConfigError, HitsConfig
+from paragon_data.hits import batch as hits_batch
 from paragon_data.mturk_format import EXTERNAL_SUBMIT_URL, HTML_QUESTION_NS
 from paragon_data.programs import Program
 from paragon_data.workspace import Workspace, open_workspace
@@ -415,7 +416,7 @@ def test_render_form_page_for_another_server(batch) -> None:
 
 def test_a_failure_while_writing_leaves_no_folder_and_no_rows(fresh: Workspace, monkeypatch) -> None:
     calls = {"n": 0}
-    real = H._write_outlined
+    real = hits_batch.write_outlined
 
     def flaky(*args, **kwargs):
         calls["n"] += 1
@@ -423,20 +424,20 @@ def test_a_failure_while_writing_leaves_no_folder_and_no_rows(fresh: Workspace, 
             raise OSError("disk full")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(H, "_write_outlined", flaky)
+    monkeypatch.setattr(hits_batch, "write_outlined", flaky)
     with pytest.raises(OSError, match="disk full"):
         H.build_batch(fresh, CONFIG, 6, now=NOW)
     _assert_nothing_left(fresh)
 
 
 def test_a_failure_at_commit_removes_the_moved_folder(fresh: Workspace, monkeypatch) -> None:
-    real_rename = H.os.rename
+    real_rename = hits_batch.os.rename
 
     def rename_then_fail(src, dst):
         real_rename(src, dst)
         raise RuntimeError("power cut")
 
-    monkeypatch.setattr(H.os, "rename", rename_then_fail)
+    monkeypatch.setattr(hits_batch.os, "rename", rename_then_fail)
     with pytest.raises(RuntimeError, match="power cut"):
         H.build_batch(fresh, CONFIG, 6, now=NOW)
     _assert_nothing_left(fresh)

@@ -324,15 +324,15 @@ def test_a_failure_while_writing_leaves_no_folder_and_no_rows(fresh: Workspace, 
 
 
 def test_a_failure_at_commit_removes_the_moved_folder(fresh: Workspace, tmp_path: Path, monkeypatch) -> None:
-    from paragon_data import hits as H
+    from paragon_data.hits import batch as hits_batch
 
-    real_rename = H.os.rename
+    real_rename = hits_batch.os.rename
 
     def rename_then_fail(src, dst):
         real_rename(src, dst)
         raise RuntimeError("power cut")
 
-    monkeypatch.setattr(H.os, "rename", rename_then_fail)
+    monkeypatch.setattr(hits_batch.os, "rename", rename_then_fail)
     with pytest.raises(RuntimeError, match="power cut"):
         V.build_verify_batch(fresh, HITS, VERIFY, out=tmp_path / "v", now=NOW)
     _assert_nothing_recorded(fresh, tmp_path / "v")
